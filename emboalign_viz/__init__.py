@@ -1,0 +1,1 @@
+"""EmboAlign Viz: the tool (CLI, sessions, Rerun logging, viser app)."""
