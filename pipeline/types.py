@@ -202,6 +202,7 @@ class Track3D:
     valid: np.ndarray  # (T, K) bool (visible and with valid depth)
     depth_fit: DepthFit
     backend: str  # depth backend
+    fill: np.ndarray | None = None  # (T, K) int8: 0 seen, 1 occluded (follows its object), 2 vanished, 3 held
 
 
 @dataclass(frozen=True)
@@ -307,3 +308,69 @@ class Verdict:
     source: str  # "kinematic-sim" | "simulated-controller" | "real-robot" | "human"
     details: dict[str, Any]  # measured numbers against their thresholds
     reason: str
+
+
+# ----------------------------------------------------------------------------------------------
+# Stage outputs that bundle several results (what the stage graph stores per stage).
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Output of the plausibility stage: s_vis plus the two diagnostics for every rollout."""
+
+    plausibility: Plausibility
+    diagnostics: tuple[Diagnostics, ...]  # one per rollout, by rollout index
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Output of the tracking stage: the rollouts tracked so far (on demand, in selection order)."""
+
+    tracks: tuple[Track2D, ...]
+
+    def get(self, rollout: int) -> Track2D | None:
+        for t in self.tracks:
+            if t.rollout == rollout:
+                return t
+        return None
+
+
+@dataclass(frozen=True)
+class Lifted:
+    """Output of the depth-and-lifting stage: the rollouts lifted to 3D so far."""
+
+    tracks: tuple[Track3D, ...]
+
+    def get(self, rollout: int) -> Track3D | None:
+        for t in self.tracks:
+            if t.rollout == rollout:
+                return t
+        return None
+
+
+@dataclass(frozen=True)
+class SelectionResult:
+    selection: Selection
+    costs: tuple[RolloutCost, ...]  # one per lifted rollout
+
+    def cost(self, rollout: int) -> RolloutCost | None:
+        for c in self.costs:
+            if c.rollout == rollout:
+                return c
+        return None
+
+
+@dataclass(frozen=True)
+class OptimizeResult:
+    trajectory: Trajectory
+    trace: OptTrace
+
+
+@dataclass(frozen=True)
+class Execution:
+    """Output of the execute stage."""
+
+    verdict: Verdict
+    trajectory_source: str  # which trajectory was executed ("optimized", "retarget:3", ...)
+    record: dict[str, Any]  # executor's log (object poses per step, contact events), JSON-able + arrays

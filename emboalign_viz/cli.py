@@ -1,0 +1,222 @@
+"""`emboalign-viz`: a thin layer over functions that the tests call directly."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from pipeline.config import FALLBACKS, SCOPE_MODES, TASKS
+
+
+class UsageError(Exception):
+    """Bad input from the command line: printed without a traceback, exit code 2."""
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="stack", help=f"one of: {', '.join(TASKS)} (default stack)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--store", type=Path, default=None, help="session store (default ./sessions or $EMBOALIGN_SESSIONS)")
+    p.add_argument("--n", type=int, default=None, help="number of rollouts N (default 16)")
+    p.add_argument("--frames", type=int, default=None, help="frames per rollout T (default 48)")
+    p.add_argument("--eps", type=float, default=None, help="selection threshold on the spatial cost")
+    p.add_argument("--lam", type=float, default=None, help="lambda of Eq. 6")
+    p.add_argument("--fallback", choices=FALLBACKS, default=None,
+                   help="when no rollout passes: none (stop) or min-cost (take the cheapest)")
+    p.add_argument("--lift-all", action="store_true", help="lift every rollout, not only until one passes")
+    p.add_argument("--use-diagnostics", action="store_true",
+                   help="also reject on first-frame consistency and camera motion")
+    p.add_argument("--scope", choices=SCOPE_MODES, default=None,
+                   help="scoped: goal/path as written (default); uniform: Eq. 2 literally")
+    p.add_argument("--program", type=Path, default=None, help="a constraint program (.py) or ReKep folder to use")
+    p.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="emboalign-viz",
+        description="Visual debugger for the EmboAlign pipeline (video rollouts + constraints).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="run every stage headless on the embedded tabletop and store a session")
+    _add_run_options(p)
+    p.add_argument("--json", action="store_true", help="end with one JSON object on the last stdout line")
+
+    p = sub.add_parser("bench", help="benchmarks")
+    bsub = p.add_subparsers(dest="bench", required=True)
+    b = bsub.add_parser("tasks", help="the component ablation over the six tasks + selection statistics")
+    b.add_argument("--trials", type=int, default=3, help="trials per task (default 3)")
+    b.add_argument("--tasks", default=",".join(TASKS), help="comma-separated subset of tasks")
+    b.add_argument("--store", type=Path, default=None)
+    b.add_argument("--json", action="store_true")
+    b = bsub.add_parser("optimize", help="Eq. 6 solver against plain SLSQP with finite differences")
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--frames", type=int, default=48)
+    b = bsub.add_parser("rescore", help="re-scoring N lifted rollouts after a constraint edit")
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--n", type=int, default=32)
+    b.add_argument("--frames", type=int, default=48)
+
+    p = sub.add_parser("constraints", help="constraint programs")
+    csub = p.add_subparsers(dest="constraints", required=True)
+    c = csub.add_parser("check", help="compile a program and evaluate every constraint once")
+    c.add_argument("program", type=Path, help="a .py program or a ReKep folder")
+    c.add_argument("--keypoints", type=Path, default=None, help="JSON K x 3 list of keypoint positions (metres)")
+    c.add_argument("--ee", default=None, help="end effector position x,y,z (default: the first keypoint)")
+    c.add_argument("--json", action="store_true")
+    c = csub.add_parser("export-rekep", help="write a program as a ReKep folder")
+    c.add_argument("program", type=Path)
+    c.add_argument("folder", type=Path)
+
+    p = sub.add_parser("session", help="sessions on disk")
+    ssub = p.add_subparsers(dest="session", required=True)
+    s = ssub.add_parser("validate", help="check a session directory against the schema")
+    s.add_argument("dir", type=Path)
+    s = ssub.add_parser("list", help="list the sessions in a store")
+    s.add_argument("--store", type=Path, default=None)
+    return parser
+
+
+def _print_json(obj) -> None:
+    sys.stdout.write(json.dumps(obj, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def cmd_run(args) -> int:
+    from emboalign_viz.runner import config_from_args, format_summary, run_headless
+
+    cfg = config_from_args(args)
+    summary = run_headless(cfg, store=args.store, program=args.program, rerun=not args.no_rerun,
+                           quiet_progress=False)
+    sys.stdout.write(format_summary(summary) + "\n")
+    if args.json:
+        _print_json(summary)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    if args.bench == "tasks":
+        from emboalign_viz.bench import bench_tasks, format_bench_tasks
+
+        tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+        bad = [t for t in tasks if t not in TASKS]
+        if bad:
+            raise UsageError(f"--tasks: unknown task(s) {bad}; expected a subset of {', '.join(TASKS)}")
+        if args.trials < 1:
+            raise UsageError(f"--trials: expected >= 1, got {args.trials}")
+        result = bench_tasks(tasks=tasks, trials=args.trials, store=args.store)
+        sys.stdout.write(format_bench_tasks(result) + "\n")
+        if args.json:
+            _print_json(result)
+        return 0
+    if args.bench == "optimize":
+        from emboalign_viz.bench import bench_optimize_cli
+
+        result = bench_optimize_cli(T=args.frames)
+    else:
+        from emboalign_viz.bench import bench_rescore_cli
+
+        result = bench_rescore_cli(n=args.n, t=args.frames)
+    if args.json:
+        _print_json(result)
+    else:
+        for k, v in result.items():
+            sys.stdout.write(f"{k:>14}: {v}\n")
+    return 0
+
+
+def cmd_constraints(args) -> int:
+    from pipeline.constraints import check_program
+
+    if args.constraints == "export-rekep":
+        from emboalign_viz.runner import export_program_rekep
+
+        export_program_rekep(args.program, args.folder)
+        sys.stdout.write(f"wrote {args.folder}\n")
+        return 0
+    keypoints = None
+    if args.keypoints is not None:
+        keypoints = _read_keypoints(args.keypoints)
+    ee = None
+    if args.ee is not None:
+        try:
+            ee = [float(x) for x in args.ee.split(",")]
+        except ValueError:
+            ee = []
+        if len(ee) != 3:
+            raise UsageError(f"--ee: expected three numbers x,y,z in metres, got {args.ee!r}")
+    if not args.program.exists():
+        raise UsageError(f"{args.program}: no such file or folder (expected a .py program or a ReKep folder)")
+    import numpy as np
+
+    report = check_program(args.program, None if keypoints is None else np.asarray(keypoints),
+                           None if ee is None else np.asarray(ee))
+    if args.json:
+        _print_json(report.to_dict())
+    else:
+        sys.stdout.write(report.format_text() + "\n")
+    return 0 if report.ok else 1
+
+
+def _read_keypoints(path: Path):
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UsageError(f"{path}: no such file (expected a JSON K x 3 list of keypoint positions)")
+    except json.JSONDecodeError as e:
+        raise UsageError(f"{path}: not valid JSON ({e.msg} at line {e.lineno}); expected a K x 3 list")
+    if isinstance(data, dict) and "init_keypoint_positions" in data:
+        data = data["init_keypoint_positions"]
+    ok = isinstance(data, list) and data and all(
+        isinstance(r, list) and len(r) == 3 and all(isinstance(x, (int, float)) for x in r) for r in data)
+    if not ok:
+        raise UsageError(f"{path}: expected a non-empty JSON list of [x, y, z] number triples (metres)")
+    return data
+
+
+def cmd_session(args) -> int:
+    from emboalign_viz.store import SessionStore, validate_main
+
+    if args.session == "validate":
+        return validate_main(args.dir, out=lambda line: sys.stdout.write(line + "\n"))
+    from emboalign_viz.runner import resolve_store
+
+    store = SessionStore(resolve_store(args.store))
+    for row in store.list(include_corrupt=True):
+        sys.stdout.write(json.dumps(row.to_dict(), default=_json_default) + "\n")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handlers = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session}
+    try:
+        return handlers[args.command](args)
+    except UsageError as e:
+        sys.stderr.write(f"emboalign-viz {args.command}: error: {e}\n")
+        return 2
+    except ValueError as e:  # config validation names the field
+        sys.stderr.write(f"emboalign-viz {args.command}: error: {e}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,292 @@
+"""Headless runs: a Trial wired to a session on disk and a Rerun recording.
+
+`run_headless` is what `emboalign-viz run` calls, and what tests call directly.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.config import PipelineConfig
+from pipeline.context import StageContext
+from pipeline.run import StageRecord, Trial
+from pipeline.types import STAGES
+
+from emboalign_viz.progress import TerminalProgress
+
+
+def resolve_store(store: Path | None) -> Path:
+    """--store, else $EMBOALIGN_SESSIONS, else ./sessions."""
+    if store is not None:
+        return Path(store)
+    env = os.environ.get("EMBOALIGN_SESSIONS")
+    return Path(env) if env else Path.cwd() / "sessions"
+
+
+def config_from_args(args) -> PipelineConfig:
+    """The PipelineConfig an argparse namespace of `run` asks for (validated)."""
+    cfg = PipelineConfig(task=args.task, seed=args.seed)
+    changes: dict[str, Any] = {}
+    if args.n is not None:
+        changes["n_rollouts"] = args.n
+    if args.frames is not None:
+        changes["n_frames"] = args.frames
+    if args.eps is not None:
+        changes["eps"] = args.eps
+    if args.fallback is not None:
+        changes["fallback"] = args.fallback
+    if args.lift_all:
+        changes["lift_all"] = True
+    if args.use_diagnostics:
+        changes["use_diagnostics"] = True
+    if args.scope is not None:
+        changes["scope_mode"] = args.scope
+    cfg = replace(cfg, **changes)
+    if args.lam is not None:
+        cfg = replace(cfg, optimize=replace(cfg.optimize, lam=args.lam))
+    cfg.validate()
+    return cfg
+
+
+def load_program_file(path: Path) -> tuple[str, dict | None]:
+    """A .py program, or a ReKep folder (stage files + metadata.json)."""
+    from pipeline.constraints import import_rekep
+
+    path = Path(path)
+    if path.is_dir():
+        return import_rekep(path)
+    try:
+        return path.read_text(), None
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the constraint program ({e.strerror})") from None
+
+
+def export_program_rekep(program_path: Path, folder: Path) -> None:
+    from pipeline.constraints import export_rekep, parse_program
+
+    source, meta = load_program_file(program_path)
+    prog = parse_program(source, origin="import", backend="user", metadata=meta)
+    export_rekep(prog, meta or {}, folder)
+
+
+class SessionRecorder:
+    """Stores every stage output in the session and logs it to Rerun, as the trial runs."""
+
+    def __init__(self, trial: Trial, session, rec=None, progress: TerminalProgress | None = None) -> None:
+        self.trial = trial
+        self.session = session
+        self.rec = rec
+        self.progress = progress
+        self._saved_counts: dict[str, int] = {}
+
+    def __call__(self, record: StageRecord, output: Any) -> None:
+        s = self.session
+        common = dict(backend=record.backend, params=record.params, duration_s=record.duration_s,
+                      inputs=record.fingerprint, note=record.note)
+        if record.state == "done":
+            if record.stage == "constraints":
+                common["origin"] = "edit" if output.origin == "edit" else (
+                    "import" if output.origin == "import" else "run")
+            s.save_output(record.stage, output, **common)
+            self._log(record.stage, output)
+            if record.stage == "selection":
+                self._resave_on_demand()
+        elif record.state == "failed":
+            s.save_output(record.stage, None, state="failed", error=record.error, **common)
+        elif record.state in ("skipped", "cancelled"):
+            s.save_output(record.stage, None, state="not-run", note=f"{record.state}: {record.note}",
+                          **{k: v for k, v in common.items() if k != "note"})
+        if self.progress is not None and record.state != "running":
+            extra = f" ({record.note})" if record.note else ""
+            err = f": {record.error}" if record.error else ""
+            self.progress.end(f"  {record.stage:<13} {record.state:<8} {record.duration_s:6.2f}s "
+                              f"{record.backend}{err}{extra}"[:200])
+        if record.stage in ("tracking", "depth") and output is not None:
+            self._saved_counts[record.stage] = len(output.tracks)
+
+    def _resave_on_demand(self) -> None:
+        """Selection lifted more rollouts: store the grown tracking and depth outputs too."""
+        for stage in ("tracking", "depth"):
+            out = self.trial.outputs.get(stage)
+            if out is not None and len(out.tracks) > self._saved_counts.get(stage, 0):
+                rec = self.trial.records[stage]
+                self.session.save_output(stage, out, backend=rec.backend, params=rec.params,
+                                         inputs=rec.fingerprint, note=rec.note)
+                self._saved_counts[stage] = len(out.tracks)
+                self._log(stage, out)
+
+    def _log(self, stage: str, output: Any) -> None:
+        if self.rec is None:
+            return
+        from emboalign_viz import rerun_log as rl
+
+        t = self.trial
+        if stage == "observation":
+            rl.log_observation(self.rec, output)
+        elif stage == "keypoints":
+            rl.log_keypoints(self.rec, output)
+        elif stage == "rollouts":
+            rl.log_rollouts(self.rec, output)
+        elif stage == "plausibility":
+            rl.log_rollouts_scores(self.rec, output.plausibility)
+        elif stage == "depth":
+            for tr3 in output.tracks:
+                tr2 = t.outputs["tracking"].get(tr3.rollout)
+                rl.log_tracks(self.rec, tr2, tr3)
+        elif stage == "selection":
+            for cost in output.costs:
+                rl.log_costs(self.rec, cost, t.program.names)
+            rl.log_selection(self.rec, output.selection)
+        elif stage == "grasp":
+            rl.log_grasp(self.rec, output)
+        elif stage == "retarget":
+            rl.log_trajectory(self.rec, "xi0", output)
+        elif stage == "optimize":
+            rl.log_trajectory(self.rec, "xi_opt", output.trajectory)
+            rl.log_opt_trace(self.rec, output.trace)
+        elif stage == "execute":
+            rl.log_verdict(self.rec, output.verdict)
+
+
+def summarize(trial: Trial, session=None, wall_s: float | None = None) -> dict[str, Any]:
+    """What a headless run reports (and what --json prints)."""
+    sel = trial.outputs.get("selection")
+    rejected = []
+    accepted = None
+    if sel is not None and trial.state("selection") in ("done", "reused"):
+        accepted = sel.selection.accepted
+        rejected = [{"index": d.rollout, "status": d.status, "reason": d.reason}
+                    for d in sel.selection.decisions if d.status != "accepted"]
+    cost_init = cost_opt = obj_init = obj_opt = None
+    opt = trial.outputs.get("optimize")
+    if opt is not None and trial.state("optimize") in ("done", "reused"):
+        cc = opt.trace.constraint_costs
+        cost_init, cost_opt = float(np.sum(cc[0])), float(np.sum(cc[-1]))
+        obj_init, obj_opt = float(opt.trace.objective[0]), float(opt.trace.objective[-1])
+    ex = trial.outputs.get("execute")
+    success = None
+    verdict_reason = ""
+    if ex is not None and trial.state("execute") in ("done", "reused"):
+        success = bool(ex.verdict.success)
+        verdict_reason = ex.verdict.reason
+    stages = {}
+    for s in STAGES:
+        r = trial.records.get(s)
+        stages[s] = None if r is None else {
+            "state": trial.state(s), "backend": r.backend, "duration_s": round(r.duration_s, 4),
+            "note": r.note, "error": r.error}
+    return {
+        "session": None if session is None else str(session.path),
+        "task": trial.config.task,
+        "seed": trial.config.seed,
+        "instruction": trial.outputs["observation"].instruction if "observation" in trial.outputs else "",
+        "accepted": accepted,
+        "rejected": rejected,
+        "eps": trial.config.eps,
+        "cost_init": cost_init,
+        "cost_opt": cost_opt,
+        "objective_init": obj_init,
+        "objective_opt": obj_opt,
+        "success": success,
+        "verdict": verdict_reason,
+        "backends": {s: v["backend"] for s, v in stages.items() if v is not None and v["backend"]},
+        "stages": stages,
+        "wall_s": None if wall_s is None else round(wall_s, 3),
+    }
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The human-readable end of `emboalign-viz run`."""
+    lines = ["", f"session   {summary['session']}", f"task      {summary['task']} (seed {summary['seed']}): "
+             f"{summary['instruction']}"]
+    acc = summary["accepted"]
+    lines.append(f"accepted  {'none' if acc is None else f'rollout {acc}'} (eps = {summary['eps']:g})")
+    for r in summary["rejected"]:
+        lines.append(f"  rollout {r['index']:2d} {r['status']:<10} {r['reason']}")
+    if summary["cost_init"] is not None:
+        lines.append(f"cost      constraints {summary['cost_init']:.4g} -> {summary['cost_opt']:.4g} "
+                     f"(objective {summary['objective_init']:.4g} -> {summary['objective_opt']:.4g})")
+    else:
+        lines.append("cost      optimization did not run")
+    succ = summary["success"]
+    lines.append(f"verdict   {'not executed' if succ is None else ('SUCCESS' if succ else 'FAILURE')}"
+                 f"{': ' + summary['verdict'] if summary['verdict'] else ''}")
+    lines.append("backends  " + ", ".join(f"{k}={v}" for k, v in summary["backends"].items()))
+    if summary.get("wall_s") is not None:
+        lines.append(f"wall      {summary['wall_s']:.1f} s")
+    return "\n".join(lines)
+
+
+def open_recording(session):
+    """One explicit Rerun stream per session, writing recording.rrd."""
+    from emboalign_viz import rerun_log
+
+    return rerun_log.open_recording(session.path / "recording.rrd", session.session_id)
+
+
+def run_headless(
+    config: PipelineConfig,
+    *,
+    store: Path | None = None,
+    program: Path | None = None,
+    rerun: bool = True,
+    tags: tuple[str, ...] = (),
+    quiet_progress: bool = True,
+    trial_hook=None,
+) -> dict[str, Any]:
+    """Run every stage on the embedded tabletop, store the session, return the summary.
+
+    Args:
+        config: the trial's parameters (validated).
+        store: session store root (see `resolve_store`).
+        program: a constraint program file or ReKep folder to use instead of the embedded VLM's.
+        rerun: write recording.rrd.
+        tags: session tags, e.g. ("benchmark",).
+        quiet_progress: no progress on stderr.
+        trial_hook: called with the Trial after the run and before it closes (benchmarks use it).
+    """
+    from emboalign_viz.store import SessionStore
+    from pipeline.sim import make_world
+
+    config.validate()
+    t0 = time.perf_counter()
+    store_obj = SessionStore(resolve_store(store))
+    store_obj.ensure_writable()
+    world = make_world(config.task, config.seed, config.width, config.height)
+    session = store_obj.create(config, world.instruction, tags=tags, task=config.task)
+    session.save_eval_only("world", world.to_dict())
+    rec = open_recording(session) if rerun else None
+    progress = TerminalProgress(quiet=quiet_progress)
+    trial = Trial(config, world=world)
+    recorder = SessionRecorder(trial, session, rec, None if quiet_progress else progress)
+    trial.on_record = recorder
+    result: dict[str, Any]
+    try:
+        if program is not None:
+            source, meta = load_program_file(program)
+            trial.set_program(source, origin="import", backend=f"file:{Path(program).name}", metadata=meta)
+        for stage in STAGES:
+            progress.begin(stage)
+            trial.run_stage(stage, StageContext(on_progress=progress))
+            if stage == "rollouts" and trial.sim_private is not None:
+                session.save_eval_only("sim_private", trial.sim_private.to_dict())
+        ex = trial.outputs.get("execute")
+        if ex is not None and trial.state("execute") == "done":
+            session.add_verdict(ex.verdict)
+        if trial_hook is not None:
+            trial_hook(trial, session)
+        if rec is not None:
+            from emboalign_viz import rerun_log
+
+            rerun_log.close_recording(rec)
+            session.set_recording()
+        result = summarize(trial, session, time.perf_counter() - t0)
+    finally:
+        trial.close()
+    return result
