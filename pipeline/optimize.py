@@ -29,7 +29,7 @@ with the same batched value-and-gradient call, for comparison and for scipy < 1.
 from __future__ import annotations
 
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 from scipy.optimize import minimize
@@ -744,18 +744,40 @@ def baseline_slsqp(
 def bench_optimize(
     T: int = 48,
     repeats: int = 1,
-    evaluator_factory: Callable[[], BatchEvaluator] | None = None,
+    evaluator_factory: Callable[[Any, np.ndarray], BatchEvaluator] | None = None,
     latency_s: float = 0.0,
     config: OptimizeConfig | None = None,
 ) -> dict:
     """Time `optimize` against `baseline_slsqp` on `bench_problem(T)`; best of `repeats` each.
 
-    `evaluator_factory()` returns the evaluator to use (e.g. the real sandbox's); by default the
-    numpy `bench_evaluator`. Each run is wrapped in a `CountingEvaluator` (with `latency_s`).
+    Args:
+        T: timesteps.
+        repeats: runs of each solver; the fastest is reported.
+        evaluator_factory: `(program, grasped) -> evaluator`, called once per run with
+            `BENCH_PROGRAM` parsed by `pipeline.constraints.parse_program` and the (K,) grasped
+            mask, e.g. `lambda program, grasped: sandbox.evaluator(program, grasped)`. None: the
+            numpy `bench_evaluator` in process.
+        latency_s: extra seconds per evaluator call (mimics IPC), 0 by default.
+        config: solver settings (the defaults of `OptimizeConfig` when None).
+
+    Returns:
+        speedup, times, final objectives and both solvers' iteration and evaluator-call counts.
     """
     config = config or OptimizeConfig()
     problem = bench_problem(T)
-    factory = evaluator_factory or (lambda: bench_evaluator)
+    if evaluator_factory is None:
+        def factory() -> BatchEvaluator:
+            return bench_evaluator
+    else:
+        from pipeline.constraints import parse_program
+
+        program = parse_program(BENCH_PROGRAM, origin="edit", backend="bench")
+        if tuple(program.names) != BENCH_NAMES:
+            raise ValueError(f"BENCH_PROGRAM parsed to constraints {program.names}; expected {BENCH_NAMES}")
+
+        def factory() -> BatchEvaluator:
+            return evaluator_factory(program, problem["grasped"])
+
     args = (problem["xi0"], problem["keypoints"], problem["grasped"])
     ours_t, base_t = np.inf, np.inf
     for _ in range(max(1, repeats)):

@@ -462,7 +462,7 @@ class Trial:
         obs: Observation = self.outputs["observation"]
         d_hat = self.backends.depth.estimate(self.outputs["rollouts"].rollouts[i], ctx.sub(0.5, 0.8))
         fit = fit_affine(d_hat[0], obs.depth)
-        tr3 = lift(tr2, d_hat, fit, obs.camera)
+        tr3 = lift(tr2, d_hat, fit, obs.camera, backend=self.backends.depth.name)
         calibrated = fit.alpha * d_hat + fit.beta
         tr3 = complete_tracks(tr3, tr2, calibrated, self.outputs["keypoints"].instance_ids, obs.camera)
         self.outputs["depth"] = Lifted(tracks=lifted.tracks + (tr3,))

@@ -182,3 +182,21 @@ def test_bench_program_matches_the_numpy_evaluator():
     ee, kp = rng.normal(size=(5, 3)) * 0.1, rng.normal(size=(5, 8, 3)) * 0.1
     per_config = np.array([[ns[n](ee[b], kp[b]) for n in BENCH_NAMES] for b in range(5)])
     np.testing.assert_allclose(per_config, bench_evaluator(ee, kp), atol=1e-15)
+
+
+def test_bench_with_an_evaluator_factory():
+    try:
+        from pipeline.constraints import parse_program  # noqa: F401
+    except ImportError:
+        pytest.skip("pipeline.constraints.parse_program is not available yet")
+    from pipeline.optimize import bench_evaluator
+
+    seen = []
+
+    def factory(program, grasped):
+        seen.append((program.names, grasped.sum()))
+        return bench_evaluator
+
+    out = bench_optimize(T=8, evaluator_factory=factory)
+    assert seen and seen[0][1] == 4
+    assert out["ours_obj"] <= out["baseline_obj"] * 1.01

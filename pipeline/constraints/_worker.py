@@ -1,0 +1,279 @@
+"""The sandbox worker: a separate interpreter that runs constraint programs under resource limits.
+
+Started by `_sandbox.Sandbox` as `python -I -c <boot>` with this folder on sys.path; it imports only
+the standard library, numpy, `_whitelist` and `_runtime`. Requests (from the trusted parent) are
+length-prefixed pickles; replies are length-prefixed JSON headers followed by raw float64 bytes, so
+the parent never unpickles anything this process produced.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import signal
+import struct
+import sys
+import traceback
+
+import numpy as np
+
+import _runtime as R  # noqa: E402  (flat import: this folder is on sys.path)
+
+_IN = 0
+_OUT = -1  # set in main(): a private duplicate of the stdout pipe
+
+
+def _read_exact(n: int) -> bytes:
+    chunks = []
+    while n:
+        b = os.read(_IN, min(n, 1 << 20))
+        if not b:
+            raise EOFError
+        chunks.append(b)
+        n -= len(b)
+    return b"".join(chunks)
+
+
+def _recv():
+    (n,) = struct.unpack(">I", _read_exact(4))
+    return pickle.loads(_read_exact(n))
+
+
+def _send(header: dict, payload: bytes = b"") -> None:
+    h = json.dumps(header).encode()
+    data = struct.pack(">II", len(h), len(payload)) + h + payload
+    view = memoryview(data)
+    while view:
+        k = os.write(_OUT, view)
+        view = view[k:]
+
+
+def _set_limits(cfg: dict) -> None:
+    import resource
+
+    def lim(which, soft, hard=None):
+        try:
+            resource.setrlimit(which, (soft, soft if hard is None else hard))
+        except (ValueError, OSError):
+            pass
+
+    vm_kb = 0
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmSize:"):
+                    vm_kb = int(line.split()[1])
+    except OSError:
+        pass
+    lim(resource.RLIMIT_AS, vm_kb * 1024 + int(cfg["memory_mb"]) * (1 << 20))
+    lim(resource.RLIMIT_CORE, 0)
+    lim(resource.RLIMIT_FSIZE, 0)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    if hasattr(resource, "RLIMIT_NPROC"):
+        lim(resource.RLIMIT_NPROC, 0)
+    fds = [int(x) for x in os.listdir("/proc/self/fd")] if os.path.isdir("/proc/self/fd") else [0, 1, 2, _OUT]
+    lim(resource.RLIMIT_NOFILE, max(fds) + 1)
+    sys.setrecursionlimit(int(cfg["max_recursion"]))
+
+
+def _warm_up() -> None:
+    """Import, before the file-descriptor limit, what numpy loads lazily when raising or reducing."""
+    probes = (
+        lambda: np.zeros(3) + np.zeros(4),
+        lambda: np.sum(np.zeros(3), axis=2),
+        lambda: np.linalg.inv(np.zeros((2, 2))),
+        lambda: np.linalg.norm(np.zeros((2, 2)), ord="fro"),
+        lambda: np.median(np.zeros(3)),
+        lambda: np.std(np.zeros(3)),
+        lambda: np.isclose(np.zeros(3), 1.0),
+        lambda: np.float64(1.0) / 0.0,
+        lambda: int("x"),
+    )
+    with np.errstate(all="ignore"):
+        for probe in probes:
+            try:
+                probe()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+def _cpu_backstop(seconds: float) -> None:
+    """A CPU rlimit just above the parent's deadline, in case the parent cannot kill us."""
+    import resource
+
+    used = resource.getrusage(resource.RUSAGE_SELF)
+    spent = used.ru_utime + used.ru_stime
+    soft = int(math.ceil(spent + seconds * 4 + 2))
+    try:
+        _, hard = resource.getrlimit(resource.RLIMIT_CPU)
+        resource.setrlimit(resource.RLIMIT_CPU, (soft, hard))
+    except (ValueError, OSError):
+        pass
+
+
+def _line_of(exc: BaseException) -> int | None:
+    line = None
+    for frame, lineno in traceback.walk_tb(exc.__traceback__):
+        if frame.f_code.co_filename == "<program>":
+            line = lineno
+    return line
+
+
+class _Program:
+    def __init__(self, scalar_tree, batched_tree, grasped_ref, cfg):
+        self.grasped_ref = grasped_ref
+        self.cfg = cfg
+        self.scalar = R.scalar_globals(R.make_grasp_helper(grasped_ref))
+        exec(compile(scalar_tree, "<program>", "exec"), self.scalar)
+        self.batched = None
+        self.vector_ok: dict[str, bool] = {}
+        self.verified: set[str] = set()
+        try:
+            g = R.batched_globals(R.make_grasp_helper(grasped_ref))
+            for k, v in self.scalar.items():
+                if k not in g and not callable(v):
+                    g[k] = v
+            exec(compile(batched_tree, "<program>", "exec"), g)
+            self.batched = g
+        except Exception:  # noqa: BLE001 - a batched form that does not compile just means "loop"
+            self.batched = None
+
+    def _scalar_rows(self, name, ee, kps, rows):
+        fn = self.scalar[name]
+        out = np.full(len(rows), np.nan)
+        errs: list[tuple[int, str]] = []
+        for i, b in enumerate(rows):
+            try:
+                v, err = R.check_scalar(fn(ee[b].copy(), kps[b].copy()))
+            except RecursionError:
+                msg = f"recursion too deep (limit {self.cfg['max_recursion']} frames)"
+                errs.extend((int(r), msg) for r in rows[i:])
+                break
+            except MemoryError:
+                msg = f"ran out of memory (limit {self.cfg['memory_mb']} MB)"
+                errs.extend((int(r), msg) for r in rows[i:])
+                break
+            except Exception as exc:  # noqa: BLE001 - untrusted code: every failure is a message
+                line = _line_of(exc)
+                where = f" (line {line})" if line else ""
+                v, err = math.nan, f"{type(exc).__name__}: {exc}{where}"
+            out[i] = v
+            if err is not None:
+                errs.append((int(b), err))
+        return out, errs
+
+    def _batched_rows(self, name, ee, kps):
+        fn = self.batched[name] if self.batched else None
+        if fn is None:
+            return None
+        try:
+            res = fn(R.Batched(ee.copy()), R.Batched(kps.copy()))
+        except (R.Unbatchable, Exception):  # noqa: BLE001 - any failure: evaluate row by row
+            return None
+        return R.batched_result(res, ee.shape[0])
+
+    def evaluate(self, name, ee, kps):
+        """(values (B,), errors [(row, msg)], vectorized)."""
+        B = ee.shape[0]
+        with np.errstate(all="ignore"):
+            vals = None
+            if self.vector_ok.get(name, True):
+                vals = self._batched_rows(name, ee, kps)
+                if vals is None:
+                    self.vector_ok[name] = False
+                elif name not in self.verified:
+                    k = min(self.cfg["verify_rows"], B)
+                    rows = np.unique(np.linspace(0, B - 1, k).round().astype(int))
+                    ref, ref_errs = self._scalar_rows(name, ee, kps, rows)
+                    got = vals[rows]
+                    bad_rows = {r for r, _ in ref_errs}
+                    finite = np.array([r not in bad_rows for r in rows])
+                    agree = np.allclose(got[finite], ref[finite], rtol=1e-9, atol=1e-12) and np.all(
+                        ~np.isfinite(got[~finite])
+                    )
+                    if agree:
+                        self.verified.add(name)
+                    else:
+                        self.vector_ok[name] = False
+                        vals = None
+            if vals is not None:
+                bad = ~np.isfinite(vals)
+                errs = [(int(b), "returned NaN" if np.isnan(vals[b]) else "returned inf") for b in np.flatnonzero(bad)]
+                vals = np.where(bad, np.nan, vals)
+                return vals, errs, True
+            out, errs = self._scalar_rows(name, ee, kps, np.arange(B))
+            return out, errs, False
+
+
+def _summary(name: str, errs: list[tuple[int, str]], batch: int) -> str | None:
+    if not errs:
+        return None
+    row, msg = errs[0]
+    extra = f" (in {len(errs)} of {batch} rows; first at row {row})" if batch > 1 else ""
+    return f"{name}: {msg}{extra}"
+
+
+def main(cfg: dict) -> None:
+    global _OUT
+    _OUT = os.dup(1)
+    os.dup2(2, 1)  # anything printed by accident goes to stderr, never into the reply pipe
+    _warm_up()
+    _set_limits(cfg)
+    programs: dict[str, _Program] = {}
+    grasped_ref: list = [np.zeros(0, bool)]
+    _send({"ready": True, "pid": os.getpid()})
+    while True:
+        try:
+            msg = _recv()
+        except EOFError:
+            return
+        op = msg[0]
+        if op == "exit":
+            return
+        if op == "load":
+            _, key, scalar_tree, batched_tree = msg
+            try:
+                _cpu_backstop(cfg["time_limit_s"])
+                with np.errstate(all="ignore"):
+                    programs[key] = _Program(scalar_tree, batched_tree, grasped_ref, cfg)
+                while len(programs) > cfg["max_programs"]:
+                    programs.pop(next(iter(programs)))
+                _send({"loaded": key})
+            except MemoryError:
+                _send({"load_error": f"module-level code ran out of memory (limit {cfg['memory_mb']} MB)"})
+            except RecursionError:
+                _send({"load_error": "module-level code: recursion too deep"})
+            except Exception as exc:  # noqa: BLE001
+                line = _line_of(exc)
+                _send({"load_error": f"module-level code failed: {type(exc).__name__}: {exc}"
+                       + (f" (line {line})" if line else "")})
+            continue
+        if op == "eval":
+            _, key, names, ee, kps, grasped = msg
+            prog = programs.get(key)
+            if prog is None:
+                _send({"missing": key})
+                continue
+            grasped_ref[0] = grasped
+            _cpu_backstop(cfg["time_limit_s"])
+            B = ee.shape[0]
+            for j, name in enumerate(names):
+                try:
+                    vals, errs, vec = prog.evaluate(name, ee, kps)
+                except MemoryError:
+                    vals, errs, vec = np.full(B, np.nan), [(0, f"ran out of memory (limit {cfg['memory_mb']} MB)")], False
+                except RecursionError:
+                    vals, errs, vec = np.full(B, np.nan), [(0, "recursion too deep")], False
+                _send(
+                    {"j": j, "name": name, "error": _summary(name, errs, B), "vectorized": vec},
+                    np.ascontiguousarray(vals, dtype="<f8").tobytes(),
+                )
+            _send({"done": True})
+            continue
+        _send({"unknown": str(op)})
+
+
+if __name__ == "__main__":  # pragma: no cover - started through the boot line
+    main(json.loads(sys.argv[1]))
