@@ -70,6 +70,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("program", type=Path)
     c.add_argument("folder", type=Path)
 
+    p = sub.add_parser("report", help="success tables and failure-mode breakdown of annotated sessions")
+    p.add_argument("--store", type=Path, default=None)
+    p.add_argument("--out", type=Path, default=None, help="output folder (default STORE/report)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--task", action="append", default=None, help="only this task (repeatable)")
+    p.add_argument("--tag", action="append", default=None, help="only sessions with this tag (repeatable)")
+    p.add_argument("--author", action="append", default=None, help="only this annotator (repeatable)")
+    p.add_argument("--include-benchmark", action="store_true", help="mix benchmark sessions into the main tables")
+
     p = sub.add_parser("session", help="sessions on disk")
     ssub = p.add_subparsers(dest="session", required=True)
     s = ssub.add_parser("validate", help="check a session directory against the schema")
@@ -200,13 +209,27 @@ def cmd_session(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    from emboalign_viz.report import report_cli
+    from emboalign_viz.runner import resolve_store
+
+    return report_cli(store=resolve_store(args.store), out=args.out, json_out=args.json, tasks=args.task,
+                      tags=args.tag, authors=args.author, include_benchmark=args.include_benchmark)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session}
+    handlers = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session,
+                "report": cmd_report}
+    from emboalign_viz.schema import SessionError
+
     try:
         return handlers[args.command](args)
+    except SessionError as e:
+        sys.stderr.write(f"emboalign-viz {args.command}: error: {e}\n")
+        return 2
     except UsageError as e:
         sys.stderr.write(f"emboalign-viz {args.command}: error: {e}\n")
         return 2

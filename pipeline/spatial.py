@@ -17,20 +17,11 @@ from typing import Protocol
 
 import numpy as np
 
+from pipeline.retarget import kabsch
+from pipeline.selection import rollout_end_effector
 from pipeline.types import Camera, ConstraintProgram, RolloutCost, Track2D, Track3D
 
 SEEN, OCCLUDED, VANISHED, HELD = 0, 1, 2, 3
-
-
-def _kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t with R @ P_i + t ~ Q_i (least squares, proper rotation)."""
-    cp, cq = P.mean(axis=0), Q.mean(axis=0)
-    H = (P - cp).T @ (Q - cq)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    D = np.diag([1.0, 1.0, d])
-    R = Vt.T @ D @ U.T
-    return R, cq - R @ cp
 
 
 def _depth_at(depth: np.ndarray, uv: np.ndarray, r: int = 2) -> float:
@@ -102,8 +93,8 @@ def complete_tracks(
                     xyz[t, k] = p
                     fill[t, k] = VANISHED
                 elif seen.size >= 3:
-                    R, tr = _kabsch(ref[seen], xyz[t, seen])
-                    xyz[t, k] = R @ ref[k] + tr
+                    T_fit, _ = kabsch(ref[seen], xyz[t, seen])
+                    xyz[t, k] = T_fit[:3, :3] @ ref[k] + T_fit[:3, 3]
                     fill[t, k] = OCCLUDED
                 elif seen.size >= 1:
                     xyz[t, k] = ref[k] + (xyz[t, seen] - ref[seen]).mean(axis=0)
@@ -119,27 +110,6 @@ def complete_tracks(
         backend=track3d.backend,
         fill=fill,
     )
-
-
-def rollout_end_effector(
-    xyz: np.ndarray, grasp_keypoint: int | None, instance_ids: np.ndarray
-) -> np.ndarray:
-    """The stand-in for `end_effector` in a video (DESIGN.md section 4).
-
-    The tracked 3D position of the program's grasp keypoint, else the centroid of the keypoints of
-    the object that moves most. Returns (T, 3).
-    """
-    T, K, _ = xyz.shape
-    if grasp_keypoint is not None and 0 <= grasp_keypoint < K:
-        return np.array(xyz[:, grasp_keypoint], dtype=np.float64)
-    disp = np.linalg.norm(xyz - xyz[:1], axis=2)  # (T, K)
-    ids = np.asarray(instance_ids)
-    best, best_motion = None, -1.0
-    for obj in np.unique(ids):
-        motion = float(np.nanmax(disp[:, ids == obj])) if np.any(ids == obj) else 0.0
-        if motion > best_motion:
-            best, best_motion = obj, motion
-    return np.nanmean(xyz[:, ids == best], axis=1)
 
 
 def grasped_mask(program: ConstraintProgram, instance_ids: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ See DESIGN.md section 4. Everything here is a plain function of the dataclasses 
 
 from ._bench import bench_rescore
 from ._check import CheckReport, CheckRow, check_program
-from ._cost import scope_mask, spatial_cost
+from ._cost import scope_mask, spatial_cost, spatial_costs, stage_windows
 from ._parse import parse_program
 from ._rekep import export_rekep, import_rekep
 from ._sandbox import BatchEvaluator, EvalResult, Sandbox, SandboxConfig
@@ -25,4 +25,6 @@ __all__ = [
     "parse_program",
     "scope_mask",
     "spatial_cost",
+    "spatial_costs",
+    "stage_windows",
 ]

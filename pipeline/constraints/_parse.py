@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import ast
 import re
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -97,6 +99,7 @@ class FunctionInfo:
     params: tuple[str, ...]
     calls: set[str] = field(default_factory=set)  # module-level defs it calls (directly)
     error: str | None = None
+    mutates: bool = False  # item assignment, augmented assignment or an `out=` keyword: may write its inputs
 
     @property
     def is_constraint_signature(self) -> bool:
@@ -160,22 +163,27 @@ class _FunctionValidator(ast.NodeVisitor):
         if not isinstance(node.ctx, ast.Load):
             raise ProgramError("assigning to an attribute is not allowed", node.lineno)
         value = node.value
-        if isinstance(value, ast.Name) and value.id == "np":
+        is_np = isinstance(value, ast.Name) and value.id == "np"
+        is_linalg = (
+            isinstance(value, ast.Attribute) and value.attr == "linalg"
+            and isinstance(value.value, ast.Name) and value.value.id == "np"
+        )
+        if not (is_np or is_linalg):
+            self.visit(value)  # report the innermost problem first (`open(...)` before `.read`)
+        if is_np:
             if attr == "linalg":  # `np.linalg.<allowed>` returns before reaching here
                 raise ProgramError("`np.linalg` may only be used as `np.linalg.<function>`", node.lineno)
             if attr in W.NUMPY_FUNCTIONS or attr in W.NUMPY_CONSTANTS:
                 return
             reason = W.EXPLAINED_NUMPY.get(attr, "only whitelisted numpy math is")
             raise ProgramError(f"np.{attr} is not allowed: {reason}", node.lineno)
-        if isinstance(value, ast.Attribute) and isinstance(value.value, ast.Name) and value.value.id == "np":
-            if value.attr == "linalg":
-                if attr in W.NUMPY_LINALG:
-                    return
-                raise ProgramError(f"np.linalg.{attr} is not allowed: only {sorted(W.NUMPY_LINALG)} are", node.lineno)
+        if is_linalg:
+            if attr in W.NUMPY_LINALG:
+                return
+            raise ProgramError(f"np.linalg.{attr} is not allowed: only {sorted(W.NUMPY_LINALG)} are", node.lineno)
         if attr not in W.VALUE_ATTRIBUTES:
             hint = " (string formatting is not allowed)" if attr in ("format", "format_map") else ""
             raise ProgramError(f"attribute .{attr} is not allowed{hint}", node.lineno)
-        self.visit(value)
 
     def visit_Call(self, node: ast.Call) -> None:
         for kw in node.keywords:
@@ -231,8 +239,28 @@ class ParsedModule:
     error: str | None
 
 
+_CACHE: "OrderedDict[str, ParsedModule]" = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+
+
 def analyze(source: str) -> ParsedModule:
-    """Validate `source`; never raises."""
+    """Validate `source`; never raises. Cached by source text (results are never mutated)."""
+    if isinstance(source, str):
+        with _CACHE_LOCK:
+            hit = _CACHE.get(source)
+            if hit is not None:
+                _CACHE.move_to_end(source)
+                return hit
+    mod = _analyze(source)
+    if isinstance(source, str):
+        with _CACHE_LOCK:
+            _CACHE[source] = mod
+            while len(_CACHE) > 128:
+                _CACHE.popitem(last=False)
+    return mod
+
+
+def _analyze(source: str) -> ParsedModule:
     if not isinstance(source, str):
         return ParsedModule({}, {}, None, f"program source must be a str, got {type(source).__name__}")
     if len(source) > MAX_SOURCE_CHARS:
@@ -318,6 +346,12 @@ def _analyze_tree(tree: ast.Module) -> ParsedModule:
             v.collect_locals(info.node.body)
             for stmt in info.node.body:
                 v.visit(stmt)
+            info.mutates = any(
+                isinstance(n, ast.AugAssign)
+                or (isinstance(n, ast.Subscript) and isinstance(n.ctx, ast.Store))
+                or (isinstance(n, ast.keyword) and n.arg == "out")
+                for n in ast.walk(info.node)
+            )
         except ProgramError as exc:
             info.error = str(exc)
     compiled = ast.Module(body=[_strip_annotations(s) for s in kept], type_ignores=[])
@@ -360,6 +394,11 @@ def transitive_calls(functions: dict[str, FunctionInfo], name: str) -> set[str]:
         out.add(n)
         todo.extend(functions[n].calls)
     return out
+
+
+def may_mutate(functions: dict[str, FunctionInfo], name: str) -> bool:
+    """Whether `name` or anything it calls may write into its arguments."""
+    return functions[name].mutates or any(functions[d].mutates for d in transitive_calls(functions, name))
 
 
 def _int_tuple(value: Any, what: str) -> tuple[int, ...]:

@@ -62,6 +62,16 @@ class EvalResult:
     per_constraint_vectorized: dict[str, bool] | None = None
 
 
+def _grow_pipe(fd: int, size: int = 1 << 20) -> None:
+    """Fewer round trips for a batch of a few hundred kB (Linux F_SETPIPE_SZ; a no-op elsewhere)."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), size)
+    except (ImportError, OSError):
+        pass
+
+
 class _Died(Exception):
     pass
 
@@ -76,8 +86,9 @@ class _Compiled:
     names: tuple[str, ...]  # constraints that can run
     errors: dict[str, str]  # constraints that cannot, with why
     program_error: str | None
-    scalar_tree: ast.Module | None
-    batched_tree: ast.Module | None
+    scalar_source: str  # the program text itself (line numbers in messages are the user's)
+    batched_source: str  # the rewritten functions (see _transform.py)
+    mutating: tuple[str, ...] = ()  # constraints that may write their inputs: they get copies
 
 
 def compile_program(source: str) -> _Compiled:
@@ -88,13 +99,14 @@ def compile_program(source: str) -> _Compiled:
     errors = {c.name: f"{c.name}: {c.error}" for c in program.constraints if c.error}
     names = tuple(c.name for c in program.constraints if not c.error)
     if program.program_error or mod.tree is None:
-        return _Compiled(key, (), errors, program.program_error, None, None)
+        return _Compiled(key, (), errors, program.program_error, "", "")
+    mutating = tuple(n for n in names if _parse.may_mutate(mod.functions, n))
     funcs = [s for s in mod.tree.body if isinstance(s, ast.FunctionDef) and not mod.functions[s.name].error]
     try:
-        batched = _transform.batched_module(funcs)
+        batched = _transform.batched_source(funcs)
     except Exception:  # noqa: BLE001 - no batched form: the worker loops
-        batched = ast.Module(body=[], type_ignores=[])
-    return _Compiled(key, names, errors, None, mod.tree, batched)
+        batched = ""
+    return _Compiled(key, names, errors, None, source, batched, mutating)
 
 
 class Sandbox:
@@ -155,6 +167,8 @@ class Sandbox:
             cwd=str(_HERE),
             start_new_session=True,
         )
+        for f in (self._proc.stdin, self._proc.stdout):
+            _grow_pipe(f.fileno())
         self._buf = bytearray()
         self._ready = False
         self._loaded = set()
@@ -198,8 +212,11 @@ class Sandbox:
     def _send(self, msg) -> None:
         data = pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
         try:
-            self._proc.stdin.write(struct.pack(">I", len(data)) + data)
-            self._proc.stdin.flush()
+            fd = self._proc.stdin.fileno()
+            os.write(fd, struct.pack(">I", len(data)))
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
         except (BrokenPipeError, OSError, ValueError) as exc:
             raise _Died(str(exc)) from exc
 
@@ -247,9 +264,9 @@ class Sandbox:
         hung = self._hung.get((comp.key, "<module>"))
         if hung:
             return hung
-        self._send(("load", comp.key, comp.scalar_tree, comp.batched_tree))
+        self._send(("load", comp.key, comp.scalar_source, comp.batched_source, comp.mutating))
         try:
-            header, _ = self._recv(time.monotonic() + self.config.time_limit_s + 1.0)
+            header, _ = self._recv(time.monotonic() + self.config.time_limit_s)
         except _TimedOut:
             err = f"module-level code timed out after {self.config.time_limit_s:g} s"
             self._hung[(comp.key, "<module>")] = err

@@ -22,13 +22,19 @@ class _Subst(ast.NodeTransformer):
         self.mapping = mapping
 
     def visit_Name(self, node: ast.Name):
-        if node.id in self.mapping:
-            return copy.deepcopy(self.mapping[node.id])
-        return node
+        return self.mapping.get(node.id, node)  # each placeholder occurs once in a template
+
+
+_TEMPLATES: dict[str, ast.Module] = {}
 
 
 def _stmts(template: str, **subst: ast.AST) -> list[ast.stmt]:
-    tree = ast.parse(template)
+    tree = _TEMPLATES.get(template)
+    if tree is None:
+        tree = _TEMPLATES[template] = ast.parse(template)
+    tree = copy.deepcopy(tree)
+    if not subst:
+        return tree.body
     mapping = {f"__{k}__": v for k, v in subst.items()}
     return [_Subst(mapping).visit(s) for s in tree.body]
 
@@ -81,7 +87,7 @@ class _ExprRewriter(ast.NodeTransformer):
 
 
 def _rx(node: ast.expr) -> ast.expr:
-    return _ExprRewriter().visit(copy.deepcopy(node))
+    return _ExprRewriter().visit(node)  # the function was deep-copied once in batched_function
 
 
 def _contains_return(stmts: list[ast.stmt]) -> bool:
@@ -253,5 +259,19 @@ def batched_function(fn: ast.FunctionDef) -> ast.FunctionDef:
     return ast.fix_missing_locations(new)
 
 
-def batched_module(functions: list[ast.FunctionDef]) -> ast.Module:
-    return ast.fix_missing_locations(ast.Module(body=[batched_function(f) for f in functions], type_ignores=[]))
+_SOURCE_CACHE: dict[str, str] = {}
+
+
+def batched_source(functions: list[ast.FunctionDef]) -> str:
+    """Source text of the batched module; each function's rewrite is cached by its own code."""
+    parts = []
+    for fn in functions:
+        key = ast.dump(fn)
+        text = _SOURCE_CACHE.get(key)
+        if text is None:
+            text = ast.unparse(batched_function(fn))
+            if len(_SOURCE_CACHE) > 2048:
+                _SOURCE_CACHE.clear()
+            _SOURCE_CACHE[key] = text
+        parts.append(text)
+    return "\n\n".join(parts) + "\n"

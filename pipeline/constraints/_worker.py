@@ -22,6 +22,7 @@ import numpy as np
 import _runtime as R  # noqa: E402  (flat import: this folder is on sys.path)
 
 _IN = 0
+_ANNOTATIONS = __import__("__future__").annotations.compiler_flag
 _OUT = -1  # set in main(): a private duplicate of the stdout pipe
 
 
@@ -122,11 +123,13 @@ def _line_of(exc: BaseException) -> int | None:
 
 
 class _Program:
-    def __init__(self, scalar_tree, batched_tree, grasped_ref, cfg):
+    def __init__(self, scalar_source, batched_source, mutating, grasped_ref, cfg):
+        self.mutating = frozenset(mutating)
         self.grasped_ref = grasped_ref
         self.cfg = cfg
         self.scalar = R.scalar_globals(R.make_grasp_helper(grasped_ref))
-        exec(compile(scalar_tree, "<program>", "exec"), self.scalar)
+        # Annotations stay strings (never evaluated); the parent validated every other statement.
+        exec(compile(scalar_source, "<program>", "exec", flags=_ANNOTATIONS, dont_inherit=True), self.scalar)
         self.batched = None
         self.vector_ok: dict[str, bool] = {}
         self.verified: set[str] = set()
@@ -135,7 +138,7 @@ class _Program:
             for k, v in self.scalar.items():
                 if k not in g and not callable(v):
                     g[k] = v
-            exec(compile(batched_tree, "<program>", "exec"), g)
+            exec(compile(batched_source, "<batched>", "exec", dont_inherit=True), g)
             self.batched = g
         except Exception:  # noqa: BLE001 - a batched form that does not compile just means "loop"
             self.batched = None
@@ -144,9 +147,10 @@ class _Program:
         fn = self.scalar[name]
         out = np.full(len(rows), np.nan)
         errs: list[tuple[int, str]] = []
+        copy = name in self.mutating
         for i, b in enumerate(rows):
             try:
-                v, err = R.check_scalar(fn(ee[b].copy(), kps[b].copy()))
+                v, err = R.check_scalar(fn(ee[b].copy(), kps[b].copy()) if copy else fn(ee[b], kps[b]))
             except RecursionError:
                 msg = f"recursion too deep (limit {self.cfg['max_recursion']} frames)"
                 errs.extend((int(r), msg) for r in rows[i:])
@@ -165,11 +169,13 @@ class _Program:
         return out, errs
 
     def _batched_rows(self, name, ee, kps):
-        fn = self.batched[name] if self.batched else None
+        fn = self.batched.get(name) if self.batched else None
         if fn is None:
             return None
         try:
-            res = fn(R.Batched(ee.copy()), R.Batched(kps.copy()))
+            if name in self.mutating:
+                ee, kps = ee.copy(), kps.copy()
+            res = fn(R.Batched(ee), R.Batched(kps))
         except (R.Unbatchable, Exception):  # noqa: BLE001 - any failure: evaluate row by row
             return None
         return R.batched_result(res, ee.shape[0])
@@ -233,11 +239,11 @@ def main(cfg: dict) -> None:
         if op == "exit":
             return
         if op == "load":
-            _, key, scalar_tree, batched_tree = msg
+            _, key, scalar_source, batched_source, mutating = msg
             try:
                 _cpu_backstop(cfg["time_limit_s"])
                 with np.errstate(all="ignore"):
-                    programs[key] = _Program(scalar_tree, batched_tree, grasped_ref, cfg)
+                    programs[key] = _Program(scalar_source, batched_source, mutating, grasped_ref, cfg)
                 while len(programs) > cfg["max_programs"]:
                     programs.pop(next(iter(programs)))
                 _send({"loaded": key})
@@ -257,6 +263,8 @@ def main(cfg: dict) -> None:
                 _send({"missing": key})
                 continue
             grasped_ref[0] = grasped
+            ee.flags.writeable = False  # shared by every constraint that cannot write (see `mutating`)
+            kps.flags.writeable = False
             _cpu_backstop(cfg["time_limit_s"])
             B = ee.shape[0]
             for j, name in enumerate(names):
@@ -266,6 +274,8 @@ def main(cfg: dict) -> None:
                     vals, errs, vec = np.full(B, np.nan), [(0, f"ran out of memory (limit {cfg['memory_mb']} MB)")], False
                 except RecursionError:
                     vals, errs, vec = np.full(B, np.nan), [(0, "recursion too deep")], False
+                except Exception as exc:  # noqa: BLE001 - never let one constraint take the worker down
+                    vals, errs, vec = np.full(B, np.nan), [(0, f"{type(exc).__name__}: {exc}")], False
                 _send(
                     {"j": j, "name": name, "error": _summary(name, errs, B), "vectorized": vec},
                     np.ascontiguousarray(vals, dtype="<f8").tobytes(),

@@ -13,11 +13,13 @@ import json
 from collections import OrderedDict
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from pipeline._native import ensure_native_libraries
 from pipeline.sim import _geometry as geo
 from pipeline.sim._world import TABLE_X, TABLE_Y, WorldSpec
+from pipeline.types import Observation
 
 ensure_native_libraries()
 import open3d as o3d  # noqa: E402
@@ -28,7 +30,7 @@ GRIPPER_ID = -1  # instance id of gripper pixels in the internal mask (0 in anyt
 LIGHT_DIR = np.array([0.25, 0.45, 1.0]) / np.linalg.norm([0.25, 0.45, 1.0])  # towards the light
 AMBIENT = 0.38
 DIFFUSE = 0.62
-SHADOW_KEEP = 0.12  # fraction of the diffuse light left in a shadow
+SHADOW_KEEP = 0.30  # fraction of the diffuse light left in a shadow
 
 # (specular strength, shininess, texture amplitude) per material
 MATERIALS: dict[str, tuple[float, float, float]] = {
@@ -46,6 +48,7 @@ TARGET_COLOR = np.array([0.85, 0.10, 0.10])
 # Gripper (TCP frame: x closing, z approach; fingers reach slightly past the TCP).
 FINGER_T, FINGER_W, FINGER_L, FINGER_TIP = 0.010, 0.022, 0.052, 0.006
 GRIPPER_OPEN = 0.085
+GRIPPER_SHADOW_BELOW = 0.30  # metres: gripper parts higher than this cast no shadow on the table
 
 
 @dataclass
@@ -71,16 +74,12 @@ def _gripper_parts(width: float) -> list[tuple[tuple[float, ...], tuple[float, f
         ((FINGER_T, FINGER_W, FINGER_L), (-x, 0.0, z0), finger),
         ((FINGER_T, FINGER_W, FINGER_L), (x, 0.0, z0), finger),
         ((palm_w, 0.034, 0.022), (0.0, 0.0, z0 - 0.022), (0.30, 0.31, 0.34)),
-        ((0.05, 0.05, 0.16), (0.0, 0.0, z0 - 0.18), (0.75, 0.76, 0.78)),
+        ((0.044, 0.044, 0.10), (0.0, 0.0, z0 - 0.12), (0.72, 0.73, 0.76)),
     ]
 
 
 def gripper_boxes(T_world_ee: np.ndarray, width: float) -> list[tuple[np.ndarray, tuple[float, ...]]]:
-    """(pose of the box's bottom centre, size) of each gripper box, for contact checks.
-
-    The boxes' z axes point against the approach (the part frame is flipped) so `penetration`
-    works with their bottom-centre convention.
-    """
+    """(pose of the box's bottom centre, size) of each gripper box, for contact checks."""
     out = []
     for size, off, _ in _gripper_parts(width):
         out.append((T_world_ee @ geo.pose(None, off), size))
@@ -119,10 +118,10 @@ class Renderer:
         x, y = p[:, 0], p[:, 1]
         x = np.where(inside, x, 0.0)
         y = np.where(inside, y, 0.0)
-        grain = np.sin(2 * np.pi * (x * 28.0 + 1.2 * np.sin(2 * np.pi * y * 1.7) + 0.35 * np.sin(2 * np.pi * y * 7.3)))
-        speck = np.sin(2 * np.pi * (37.0 * x + 23.0 * y)) * np.sin(2 * np.pi * (19.0 * x - 41.0 * y))
+        grain = np.sin(2 * np.pi * (x * 16.0 + 0.9 * np.sin(2 * np.pi * y * 1.3) + 0.25 * np.sin(2 * np.pi * y * 5.1)))
+        speck = np.sin(2 * np.pi * (31.0 * x + 23.0 * y)) * np.sin(2 * np.pi * (17.0 * x - 37.0 * y))
         plank = np.abs(((x + 2.0) % 0.125) - 0.0625) > 0.0605
-        albedo = TABLE_COLOR[None, :] * (1.0 + 0.07 * grain + 0.05 * speck)[:, None]
+        albedo = TABLE_COLOR[None, :] * (1.0 + 0.045 * grain + 0.06 * speck)[:, None]
         albedo[plank] *= 0.72
         grid = (np.abs(((y + 2.0) % 0.10) - 0.05) > 0.0488)
         albedo[grid & ~plank] *= 0.86
@@ -135,26 +134,22 @@ class Renderer:
             albedo[ring | cross] = TARGET_COLOR
         albedo[~inside] = (0.18, 0.18, 0.20)
         lam = AMBIENT + DIFFUSE * LIGHT_DIR[2]
-        self.table_albedo = albedo
-        self.table_lit = albedo * lam
-        self.table_shadow = albedo * (AMBIENT + SHADOW_KEEP * DIFFUSE * LIGHT_DIR[2])
+        self.table_lit_u8 = np.clip(np.round(albedo * lam * 255.0), 0, 255).astype(np.uint8)
+        shade = AMBIENT + SHADOW_KEEP * DIFFUSE * LIGHT_DIR[2]
+        self.table_shadow_u8 = np.clip(np.round(albedo * shade * 255.0), 0, 255).astype(np.uint8)
 
     def _meshes(self, world: WorldSpec) -> None:
         colors, mats = [], []
-        self.obj_V, self.obj_F, self.obj_part = [], [], []
+        self.obj_parts: list[list[tuple[np.ndarray, np.ndarray, int]]] = []
         for o in world.objects:
-            Vs, Fs, Ps, n = [], [], [], 0
+            parts = []
             for p in o.parts:
                 V, F = geo.part_mesh(p.kind, p.size)
-                Vs.append(V + np.array(p.offset))
-                Fs.append(F + n)
-                Ps.append(np.full(len(F), len(colors)))
+                parts.append((V + np.array(p.offset), F, len(colors)))
                 colors.append(p.color)
                 mats.append(_MATERIAL_CODE[p.material])
-                n += len(V)
-            self.obj_V.append(np.concatenate(Vs))
-            self.obj_F.append(np.concatenate(Fs))
-            self.obj_part.append(np.concatenate(Ps))
+            self.obj_parts.append(parts)
+        self.obj_V = self.obj_parts  # one entry per object
         self.n_obj_parts = len(colors)
         for _, _, c in _gripper_parts(GRIPPER_OPEN):
             colors.append(c)
@@ -169,53 +164,37 @@ class Renderer:
     # ------------------------------------------------------------------ per frame
 
     def _assemble(self, st: FrameState):
-        M = len(self.obj_V)
-        Vs, Fs, inst, part = [], [], [], []
-        n = 0
-        mats = []
-        for m in range(M):
+        """World vertices per part, with the part's instance id and colour index."""
+        parts: list[tuple[np.ndarray, np.ndarray, int, int]] = []  # (V, F, instance id, colour index)
+        frames = []
+        for m in range(len(self.obj_V)):
             if st.visible is not None and not st.visible[m]:
-                mats.append(None)
+                frames.append(None)
                 continue
-            A = np.eye(3) if st.deform is None else st.deform[m]
-            T = st.poses[m]
-            Vw = (self.obj_V[m] @ A.T) @ T[:3, :3].T + T[:3, 3]
-            Vs.append(Vw)
-            Fs.append(self.obj_F[m] + n)
-            inst.append(np.full(len(self.obj_F[m]), m + 1))
-            part.append(self.obj_part[m])
-            n += len(Vw)
-            mats.append((T, A))
+            A = np.eye(3) if st.deform is None else np.asarray(st.deform[m], dtype=np.float64)
+            T = np.asarray(st.poses[m], dtype=np.float64)
+            M = T[:3, :3] @ A
+            for V, F, c in self.obj_parts[m]:
+                parts.append((V @ M.T + T[:3, 3], F, m + 1, c))
+            frames.append((T, A))
         if st.T_world_ee is not None:
             for k, (size, off, _) in enumerate(_gripper_parts(st.gripper_width)):
-                Vw = geo.apply(st.T_world_ee, self.box_V * np.array(size) + np.array(off))
-                Vs.append(Vw)
-                Fs.append(self.box_F + n)
-                inst.append(np.full(12, GRIPPER_ID))
-                part.append(np.full(12, self.n_obj_parts + k))
-                n += 8
-        if not Vs:
-            return None
-        return np.concatenate(Vs), np.concatenate(Fs), np.concatenate(inst), np.concatenate(part), mats
+                V = geo.apply(st.T_world_ee, self.box_V * np.array(size) + np.array(off))
+                parts.append((V, self.box_F, GRIPPER_ID, self.n_obj_parts + k))
+        return parts, frames
 
-    def _ray_subset(self, V: np.ndarray, F: np.ndarray, inst: np.ndarray) -> np.ndarray:
-        """Flat indices of the pixels inside the image boxes of each body and of its shadow."""
-        sel = np.zeros((self.H, self.W), dtype=bool)
-        shadow = V - LIGHT_DIR[None, :] * (np.maximum(V[:, 2], 0.0) / LIGHT_DIR[2])[:, None]
-        vert_inst = np.zeros(len(V), dtype=np.int64)
-        vert_inst[F.ravel()] = np.repeat(inst, 3)
-        for i in np.unique(inst):
-            P = np.concatenate([V[vert_inst == i], shadow[vert_inst == i]])
+    def _hull_mask(self, pts_list: list[np.ndarray]) -> np.ndarray | None:
+        """(H, W) uint8 mask of the union of the image convex hulls of each world point set."""
+        out = np.zeros((self.H, self.W), dtype=np.uint8)
+        for P in pts_list:
             pc = geo.apply(self.T_cam_world, P)
             if np.any(pc[:, 2] < 0.02):
-                return np.arange(self.H * self.W)
-            uu = self.K[0, 0] * pc[:, 0] / pc[:, 2] + self.K[0, 2]
-            vv = self.K[1, 1] * pc[:, 1] / pc[:, 2] + self.K[1, 2]
-            u0, u1 = int(max(np.floor(uu.min()) - 2, 0)), int(min(np.ceil(uu.max()) + 3, self.W))
-            v0, v1 = int(max(np.floor(vv.min()) - 2, 0)), int(min(np.ceil(vv.max()) + 3, self.H))
-            if u0 < u1 and v0 < v1:
-                sel[v0:v1, u0:u1] = True
-        return np.flatnonzero(sel)
+                return None
+            uv = np.stack([self.K[0, 0] * pc[:, 0] / pc[:, 2] + self.K[0, 2],
+                           self.K[1, 1] * pc[:, 1] / pc[:, 2] + self.K[1, 2]], 1)
+            hull = cv2.convexHull(np.round(uv * 16.0).astype(np.int32))
+            cv2.fillConvexPoly(out, hull, 1, lineType=cv2.LINE_8, shift=4)
+        return cv2.dilate(out, _KERNEL)
 
     def render(self, st: FrameState, depth_only: bool = False) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
         """(rgb (H,W,3) uint8 or None, depth (H,W) float32 metres (0 = nothing), mask (H,W) int32).
@@ -225,72 +204,85 @@ class Renderer:
         H, W = self.H, self.W
         depth = self.table_depth.copy()
         mask = np.zeros(H * W, dtype=np.int32)
-        rgb = None if depth_only else self.table_lit.copy()
-        built = self._assemble(st)
-        if built is not None:
-            V, F, inst, part, mats = built
-            idx = self._ray_subset(V, F, inst)
+        rgb = None if depth_only else self.table_lit_u8.copy()
+        parts, frames = self._assemble(st)
+        if parts:
+            cover = self._hull_mask([P for P, _, _, _ in parts])
+            idx = np.arange(H * W) if cover is None else np.flatnonzero(cover)
+            sizes = [len(P) for P, _, _, _ in parts]
+            offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+            V = np.concatenate([P for P, _, _, _ in parts]).astype(np.float32)
+            F = np.concatenate([F + o for (_, F, _, _), o in zip(parts, offsets)]).astype(np.uint32)
+            tri_inst = np.concatenate([np.full(len(F), i, dtype=np.int32) for _, F, i, _ in parts])
+            tri_col = np.concatenate([np.full(len(F), c) for _, F, _, c in parts])
             scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(o3c.Tensor(V.astype(np.float32)), o3c.Tensor(F.astype(np.uint32)))
+            scene.add_triangles(o3c.Tensor(V), o3c.Tensor(F))
             ans = scene.cast_rays(o3c.Tensor(self.rays[idx]))
             t = ans["t_hit"].numpy().astype(np.float64)
             hit = np.isfinite(t) & (t < self.table_t[idx])
             hi = idx[hit]
             pid = ans["primitive_ids"].numpy()[hit].astype(np.int64)
             depth[hi] = t[hit]
-            mask[hi] = inst[pid]
+            mask[hi] = tri_inst[pid]
             if not depth_only:
-                self._shade(rgb, st, scene, idx, hit, t, pid, ans["primitive_normals"].numpy()[hit], inst, part, mats)
+                # A gripper high above the table (out of view) casts no shadow into the view.
+                shadow = self._hull_mask([_shadow_points(P) for P, _, i, _ in parts
+                                          if i != GRIPPER_ID or P[:, 2].min() < GRIPPER_SHADOW_BELOW])
+                if shadow is not None:
+                    sh = shadow.reshape(-1).astype(bool)
+                    sh[hi] = False
+                    rgb[sh] = self.table_shadow_u8[sh]
+                if len(hi):
+                    col = self._shade(scene, hi, t[hit], ans["primitive_normals"].numpy()[hit], tri_inst[pid],
+                                      tri_col[pid], frames)
+                    rgb[hi] = np.clip(np.round(col * 255.0), 0, 255).astype(np.uint8)
         depth = depth.reshape(H, W)
         mask = mask.reshape(H, W)
         if depth_only:
             return None, depth, mask
-        img = np.clip(rgb * st.gain, 0.0, 1.0).reshape(H, W, 3)
-        return np.round(img * 255.0).astype(np.uint8), depth, mask
+        rgb = rgb.reshape(H, W, 3)
+        if st.gain != 1.0:
+            lut = np.clip(np.round(np.arange(256) * st.gain), 0, 255).astype(np.uint8)
+            rgb = cv2.LUT(rgb, lut)
+        return rgb, depth, mask
 
-    def _shade(self, rgb, st, scene, idx, hit, t, pid, normals, inst, part, mats) -> None:
-        d = self.dirs[idx]
-        # Shadow rays from every cast pixel: objects' hits and the table behind them.
-        tt = np.where(hit, t, self.table_t[idx])
-        valid = np.isfinite(tt)
-        P = self.origin + np.where(valid, tt, 0.0)[:, None] * d
-        n_all = np.zeros_like(P)
-        n_all[:, 2] = 1.0
+    def _shade(self, scene, hi, t, normals, pinst, pcol, frames) -> np.ndarray:
+        d = self.dirs[hi]
+        P = self.origin + t[:, None] * d
         nh = normals.astype(np.float64)
-        flip = np.einsum("ij,ij->i", nh, d[hit]) > 0
+        flip = np.einsum("ij,ij->i", nh, d) > 0
         nh[flip] *= -1.0
-        n_all[hit] = nh
-        orig = P + n_all * 2e-4
-        srays = np.concatenate([orig, np.broadcast_to(LIGHT_DIR, orig.shape)], 1).astype(np.float32)
-        s_hit = np.isfinite(scene.cast_rays(o3c.Tensor(srays))["t_hit"].numpy()) & valid
-        # Table pixels in shadow.
-        tab = ~hit & s_hit
-        rgb[idx[tab]] = self.table_shadow[idx[tab]]
-        if not hit.any():
-            return
-        ppart = part[pid]
-        base = self.part_color[ppart]
-        mat = self.part_mat[ppart]
-        # Texture from the hit point in the object's own frame, so it moves with the object.
-        Ph = P[hit]
-        tex = np.ones(len(Ph))
-        pinst = inst[pid]
+        srays = np.concatenate([P + nh * 2e-4, np.broadcast_to(LIGHT_DIR, P.shape)], 1).astype(np.float32)
+        shadowed = np.isfinite(scene.cast_rays(o3c.Tensor(srays))["t_hit"].numpy())
+        base = self.part_color[pcol]
+        mat = self.part_mat[pcol]
+        # Texture from the hit point in the object's own frame, so that it moves with the object.
+        tex = np.ones(len(P))
         for m in np.unique(pinst):
-            if m <= 0 or mats[m - 1] is None:
+            if m <= 0 or frames[m - 1] is None:
                 continue
-            T, A = mats[m - 1]
+            T, A = frames[m - 1]
             sel = pinst == m
-            loc = (Ph[sel] - T[:3, 3]) @ T[:3, :3]
-            loc = np.linalg.solve(A, loc.T).T if not np.allclose(A, np.eye(3)) else loc
+            loc = (P[sel] - T[:3, 3]) @ T[:3, :3]
+            if not np.allclose(A, np.eye(3)):
+                loc = np.linalg.solve(A, loc.T).T
             tex[sel] = 1.0 + self.mat_tex[mat[sel]] * _pattern(loc, mat[sel] == _MATERIAL_CODE["wood"], m)
         ndl = np.maximum(nh @ LIGHT_DIR, 0.0)
-        lit = AMBIENT + DIFFUSE * ndl * np.where(s_hit[hit], SHADOW_KEEP, 1.0)
-        view = -d[hit] / np.linalg.norm(d[hit], axis=1, keepdims=True)
+        lit = AMBIENT + DIFFUSE * ndl * np.where(shadowed, SHADOW_KEEP, 1.0)
+        view = -d / np.linalg.norm(d, axis=1, keepdims=True)
         half = view + LIGHT_DIR
         half /= np.linalg.norm(half, axis=1, keepdims=True)
         spec = self.mat_spec[mat] * np.maximum(np.einsum("ij,ij->i", nh, half), 0.0) ** self.mat_shin[mat]
-        spec *= ~s_hit[hit]
-        rgb[idx[hit]] = base * (tex * lit)[:, None] + spec[:, None]
+        spec = np.where(shadowed, 0.0, spec)
+        return base * (tex * lit)[:, None] + spec[:, None]
+
+
+_KERNEL = np.ones((3, 3), dtype=np.uint8)
+
+
+def _shadow_points(P: np.ndarray) -> np.ndarray:
+    """Points projected along the light onto the table plane (their shadow's outline)."""
+    return P - LIGHT_DIR[None, :] * (np.maximum(P[:, 2], 0.0) / LIGHT_DIR[2])[:, None]
 
 
 def _pattern(p: np.ndarray, wood: np.ndarray, seed: int) -> np.ndarray:
@@ -323,3 +315,14 @@ def render(world: WorldSpec, poses: np.ndarray, **kwargs) -> tuple[np.ndarray, n
     """Render `world` with objects at `poses` (M, 4, 4); keyword arguments are `FrameState` fields."""
     rgb, depth, mask = renderer_for(world).render(FrameState(poses=np.asarray(poses, dtype=np.float64), **kwargs))
     return rgb, depth, mask
+
+
+def observe(world: WorldSpec) -> Observation:
+    """The initial RGB-D observation of `world`: frame 0 with depth, instance masks and names."""
+    rgb, depth, mask = render(world, world.initial_poses())
+    return Observation(
+        rgb=rgb, depth=depth, camera=world.camera, instruction=world.instruction,
+        instance_masks=np.where(mask > 0, mask, 0).astype(np.int32),
+        instance_names={o.instance_id: o.name for o in world.objects},
+        backend="embedded:sim-tabletop", task=world.task,
+    )

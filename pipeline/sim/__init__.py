@@ -1,0 +1,12 @@
+"""The embedded simulated tabletop: six tasks, RGB-D rendering, a rollout generator with injected
+hallucinations, kinematic execution with a per-task success check, and recorded constraint programs.
+
+DESIGN.md section 6; the tasks, contact models and thresholds are written down in docs/tasks.md.
+"""
+
+from pipeline.config import TASKS
+from pipeline.sim._render import observe
+from pipeline.sim._rollouts import SimPrivate, generate_rollouts, rendered_depth
+from pipeline.sim._world import WorldSpec, make_world
+
+__all__ = ["TASKS", "WorldSpec", "SimPrivate", "make_world", "observe", "generate_rollouts", "rendered_depth"]

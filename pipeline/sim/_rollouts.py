@@ -1,0 +1,150 @@
+"""The simulated video generator: N scripted rollouts with labelled, injected defects.
+
+`SimPrivate` is evaluation-only ground truth (defect labels, per-frame poses); the pipeline never
+reads it except through `rendered_depth`, the embedded depth backend's source.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.context import StageContext
+from pipeline.sim._render import FrameState, renderer_for
+from pipeline.sim._script import DEFECTS, LABELS, Motion, script_rollout
+from pipeline.sim._world import WorldSpec
+from pipeline.config import TASKS
+
+
+@dataclass(frozen=True, eq=False)
+class RolloutTruth:
+    """Ground truth of one rollout."""
+
+    label: str  # "clean" or a defect type
+    params: dict[str, Any]  # the defect's parameters (offsets, frames, factors) and script choices
+    poses: np.ndarray  # (M, T, 4, 4) object poses
+    deform: np.ndarray  # (M, T, 3, 3) linear map in each object's frame (identity = rigid)
+    visible: np.ndarray  # (M, T) bool
+    T_world_ee: np.ndarray  # (T, 4, 4) the drawn gripper's TCP
+    gripper_width: np.ndarray  # (T,) metres
+    gain: np.ndarray  # (T,) global brightness
+
+    def frame_state(self, t: int) -> FrameState:
+        return FrameState(poses=self.poses[:, t], deform=self.deform[:, t], visible=self.visible[:, t],
+                          T_world_ee=self.T_world_ee[t], gripper_width=float(self.gripper_width[t]),
+                          gain=float(self.gain[t]))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"label": self.label, "params": self.params, "poses": self.poses.tolist(),
+                "deform": self.deform.tolist(), "visible": self.visible.tolist(),
+                "T_world_ee": self.T_world_ee.tolist(), "gripper_width": self.gripper_width.tolist(),
+                "gain": self.gain.tolist()}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> "RolloutTruth":
+        return RolloutTruth(label=d["label"], params=d["params"], poses=np.array(d["poses"], dtype=np.float64),
+                            deform=np.array(d["deform"], dtype=np.float64), visible=np.array(d["visible"], dtype=bool),
+                            T_world_ee=np.array(d["T_world_ee"], dtype=np.float64),
+                            gripper_width=np.array(d["gripper_width"], dtype=np.float64),
+                            gain=np.array(d["gain"], dtype=np.float64))
+
+
+@dataclass(frozen=True, eq=False)
+class SimPrivate:
+    """Evaluation-only data of a generated rollout set (DESIGN.md section 5: never read by the
+    pipeline's decisions)."""
+
+    task: str
+    world_seed: int
+    seed: int
+    n_frames: int
+    object_names: tuple[str, ...]
+    rollouts: tuple[RolloutTruth, ...]
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """Defect label of each rollout: "clean" or one of the defect types."""
+        return tuple(r.label for r in self.rollouts)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"task": self.task, "world_seed": self.world_seed, "seed": self.seed, "n_frames": self.n_frames,
+                "object_names": list(self.object_names), "rollouts": [r.to_dict() for r in self.rollouts]}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> "SimPrivate":
+        return SimPrivate(task=d["task"], world_seed=int(d["world_seed"]), seed=int(d["seed"]),
+                          n_frames=int(d["n_frames"]), object_names=tuple(d["object_names"]),
+                          rollouts=tuple(RolloutTruth.from_dict(r) for r in d["rollouts"]))
+
+
+def default_labels(n: int, rng: np.random.Generator) -> list[str]:
+    """About half clean, the rest spread over the six defect types (each once before any repeats),
+    in an order shuffled by `rng`."""
+    n_clean = (n + 1) // 2
+    defects: list[str] = []
+    while len(defects) < n - n_clean:
+        defects += list(rng.permutation(DEFECTS))
+    labels = ["clean"] * n_clean + defects[: n - n_clean]
+    return [str(x) for x in rng.permutation(labels)]
+
+
+def _rng(world: WorldSpec, seed: int, *extra: int) -> np.random.Generator:
+    return np.random.default_rng([int(world.seed) & 0xFFFFFFFF, int(seed) & 0xFFFFFFFF, TASKS.index(world.task), *extra])
+
+
+def generate_rollouts(world: WorldSpec, n: int = 16, t: int = 48, seed: int = 0,
+                      ctx: StageContext | None = None) -> tuple[list[np.ndarray], SimPrivate]:
+    """N rollout videos of the task, like a VGM's samples, with labelled injected defects.
+
+    Args:
+        world: the scene (`make_world`).
+        n: number of rollouts.
+        t: frames per rollout.
+        seed: rollout seed; the same (world, n, t, seed) gives identical frames bit for bit.
+        ctx: progress and cancellation.
+
+    Returns:
+        (list of n (t, H, W, 3) uint8 RGB arrays, the evaluation-only `SimPrivate`).
+    """
+    if n < 1:
+        raise ValueError(f"generate_rollouts: n should be >= 1, got {n}")
+    if t < 2:
+        raise ValueError(f"generate_rollouts: t should be >= 2, got {t}")
+    ctx = ctx or StageContext()
+    labels = default_labels(n, _rng(world, seed, 0))
+    renderer = renderer_for(world)
+    videos, truths = [], []
+    for i, label in enumerate(labels):
+        ctx.check()
+        ctx.progress(i / n, f"rollout {i + 1}/{n}")
+        motion: Motion = script_rollout(world, t, label, _rng(world, seed, 1, i))
+        truth = RolloutTruth(label=label, params=motion.params, poses=motion.poses, deform=motion.deform,
+                             visible=motion.visible, T_world_ee=motion.ee, gripper_width=motion.width,
+                             gain=motion.gain)
+        frames = np.empty((t, world.height, world.width, 3), dtype=np.uint8)
+        for k in range(t):
+            frames[k] = renderer.render(truth.frame_state(k))[0]
+        videos.append(frames)
+        truths.append(truth)
+    ctx.progress(1.0, f"{n} rollouts")
+    private = SimPrivate(task=world.task, world_seed=world.seed, seed=int(seed), n_frames=int(t),
+                         object_names=world.object_names, rollouts=tuple(truths))
+    return videos, private
+
+
+def rendered_depth(world: WorldSpec, private: SimPrivate, i: int) -> np.ndarray:
+    """(T, H, W) float32 z-depth in metres of rollout i, re-rendered from its stored poses (0 = none)."""
+    if not 0 <= i < len(private.rollouts):
+        raise IndexError(f"rendered_depth: rollout {i} out of range 0..{len(private.rollouts) - 1}")
+    truth = private.rollouts[i]
+    renderer = renderer_for(world)
+    T = truth.poses.shape[1]
+    out = np.empty((T, world.height, world.width), dtype=np.float32)
+    for k in range(T):
+        out[k] = renderer.render(truth.frame_state(k), depth_only=True)[1]
+    return out
+
+
+__all__ = ["SimPrivate", "RolloutTruth", "generate_rollouts", "rendered_depth", "default_labels", "LABELS"]
