@@ -267,12 +267,11 @@ class AppState:
                 elif job == "stage":
                     self._run_one(stage)
                 else:
-                    start = 0
                     if job == "rerun_from":
-                        start = STAGES.index(stage)
-                        for s in STAGES[start:]:
+                        # Forget `stage` and what follows; everything before it is reused (and says so).
+                        for s in STAGES[STAGES.index(stage):]:
                             self.trial.records.pop(s, None)
-                    for s in STAGES[start:]:
+                    for s in STAGES:
                         rec = self._run_one(s)
                         if rec.state in ("failed", "cancelled") or self._cancel.is_set():
                             break

@@ -1,0 +1,62 @@
+"""The app in a real headless Chromium: load the page, press "Next step" through every stage."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from pipeline.types import STAGES
+from tests.app.synthetic_trial import wait_for
+
+pytestmark = pytest.mark.browser
+
+
+def _open_page(ctx, url: str):
+    page = ctx.new_page()
+    page.goto(url)
+    page.get_by_role("button", name="Next step").first.wait_for(timeout=20_000)
+    return page
+
+
+def test_press_next_step_through_every_stage(make_app, browser_context_factory, artifacts):
+    app = make_app()
+    ctx = browser_context_factory()
+    page = _open_page(ctx, app.url)
+    assert wait_for(lambda: len(app.views) == 1, 10)
+    view = next(iter(app.views.values()))
+    page.screenshot(path=str(artifacts / "app-start.png"))
+    for i, stage in enumerate(STAGES):
+        button = page.get_by_role("button", name="Next step").first
+        assert wait_for(lambda: button.is_enabled(), 10), f"Next step disabled before {stage}"
+        button.click()
+        assert wait_for(lambda: app.state.trial.state(stage) == "done" and not app.state.busy, 20), stage
+    assert all(app.state.trial.state(s) == "done" for s in STAGES)
+    # The page shows the stage bar's states (markdown rendered in the DOM).
+    page.get_by_text("Execute").first.wait_for(timeout=5_000)
+    assert wait_for(lambda: "✓ done" in page.content(), 5)
+    # Pick the rejected rollout and step a frame with the keyboard shortcut.
+    view.select_rollout(0)
+    page.mouse.click(700, 450)  # focus the canvas so that hotkeys go to the page, not an input
+    page.keyboard.press("ArrowRight")
+    assert wait_for(lambda: app.state.client(view.client_id).frame == 1, 5)
+    time.sleep(0.5)
+    page.screenshot(path=str(artifacts / "app-all-stages.png"))
+
+
+def test_two_pages_keep_their_own_frame(make_app, browser_context_factory, artifacts):
+    app = make_app()
+    app.state.submit("all")
+    assert app.state.wait_idle(30)
+    ctx = browser_context_factory()
+    p1 = _open_page(ctx, app.url)
+    p2 = _open_page(ctx, app.url)
+    assert wait_for(lambda: len(app.views) == 2, 10)
+    v1, v2 = list(app.views.values())
+    v1.time.set_frame(2)
+    v2.time.set_frame(4)
+    v2.select_rollout(0)
+    assert app.state.client(v1.client_id).frame == 2 and app.state.client(v2.client_id).frame == 4
+    assert app.state.selected_rollout(v1.client_id) == 2 and app.state.selected_rollout(v2.client_id) == 0
+    p1.screenshot(path=str(artifacts / "app-page1.png"))
+    p2.screenshot(path=str(artifacts / "app-page2.png"))
