@@ -62,7 +62,12 @@ class ClientView:
         self.time = TimeControls(gui, self.state, client_id, on_frame=self._frame_changed,
                                  on_rollout_step=self.step_rollout, on_next_stage=self._next_stage)
         self.stages = StageBar(gui, self.state, self.notify)
-        self.rollouts = RolloutsPanel(gui, self.state, client_id, on_select=self.select_rollout)
+        # The rollouts and their evidence get a window of their own, docked left of the scene.
+        self.side_panel = gui.add_panel()
+        with self.side_panel.add_tab("Rollouts", viser.Icon.MOVIE):
+            self.rollouts = RolloutsPanel(gui, self.state, client_id, on_select=self.select_rollout)
+        self.side_panel.dock_left()
+        self.side_panel.set_width(480)
         self.scene = ClientScene(target.scene, self.state, client_id, prefix=f"/client{client_id}")
         self._lock = threading.RLock()
         self._unsubscribe = self.state.subscribe(self._store_changed)
@@ -152,6 +157,7 @@ class ClientView:
         for p in (self.time, self.stages, self.rollouts, self.scene):
             p.remove()
         self.session_folder.remove()
+        self.side_panel.remove()
 
 
 class App:
@@ -178,6 +184,7 @@ class App:
         self.shared: SharedScene | None = None
         self._unsubscribe: Callable[[], None] | None = None
         self.picker = None
+        server.gui.configure_theme(control_width="large")
         if picker is not None:
             from emboalign_viz.app_cli import SessionPicker
 

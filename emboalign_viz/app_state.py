@@ -418,18 +418,10 @@ def trial_from_session(session, *, sandbox: Any = None) -> Trial:
                 error=f"stored output unreadable: {e}")
             done_so_far = False
             continue
-        trial.outputs[stage] = output
+        programs = None
         if stage == "constraints":
-            programs = []
-            for r in session.records("constraints"):
-                if r.state == "done":
-                    programs.append(output if r.version == done.version else session.load_output(stage, r.version))
-            trial.programs = programs
-            if getattr(output, "origin", "vlm") != "vlm":
-                trial._edited_source = output.source
-        trial._versions[stage] = done.version
-        trial.records[stage] = StageRecord(
-            stage=stage, state="done", backend=done.backend, params=trial.stage_params(stage),
-            fingerprint=trial.fingerprint(stage), duration_s=done.duration_s, version=done.version,
-            note=(done.note + "; " if done.note else "") + "loaded from the session")
+            programs = [output if r.version == done.version else session.load_output(stage, r.version)
+                        for r in session.records("constraints") if r.state == "done"]
+        trial.restore(stage, output, backend=done.backend, version=done.version, duration_s=done.duration_s,
+                      note=(done.note + "; " if done.note else "") + "loaded from the session", programs=programs)
     return trial

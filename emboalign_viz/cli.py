@@ -44,6 +44,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p)
     p.add_argument("--json", action="store_true", help="end with one JSON object on the last stdout line")
 
+    p = sub.add_parser("demo", help="a fresh session on the embedded tabletop, served in the browser")
+    p.add_argument("--task", default="stack", choices=TASKS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--store", type=Path, default=None)
+    p = sub.add_parser("open", help="serve a stored session in the browser")
+    p.add_argument("session_dir", type=Path)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--rollout", type=int, default=None, help="select this rollout on load")
+    p.add_argument("--frame", type=int, default=None, help="show this frame on load")
+    p = sub.add_parser("app", help="the browser app with a session picker")
+    p.add_argument("--store", type=Path, default=None)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8080)
+
     p = sub.add_parser("bench", help="benchmarks")
     bsub = p.add_subparsers(dest="bench", required=True)
     b = bsub.add_parser("tasks", help="the component ablation over the six tasks + selection statistics")
@@ -209,6 +226,21 @@ def cmd_session(args) -> int:
     return 0
 
 
+def cmd_app(args) -> int:
+    from emboalign_viz import app_cli
+
+    try:
+        if args.command == "demo":
+            app_cli.demo(args.task, args.seed, args.host, args.port, args.store)
+        elif args.command == "open":
+            app_cli.open_session(args.session_dir, args.host, args.port, rollout=args.rollout, frame=args.frame)
+        else:
+            app_cli.app(args.store, args.host, args.port)
+    except app_cli.PortBusy as e:
+        raise UsageError(str(e))
+    return 0
+
+
 def cmd_report(args) -> int:
     from emboalign_viz.report import report_cli
     from emboalign_viz.runner import resolve_store
@@ -222,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session,
-                "report": cmd_report}
+                "report": cmd_report, "demo": cmd_app, "open": cmd_app, "app": cmd_app}
     from emboalign_viz.schema import SessionError
 
     try:

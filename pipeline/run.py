@@ -240,6 +240,22 @@ class Trial:
         self._record("constraints", "done", backend, 0.0, note=f"version {prog.version} ({origin})")
         return prog
 
+    def restore(self, stage: str, output: Any, *, backend: str, version: int, duration_s: float = 0.0,
+                note: str = "", programs: list[ConstraintProgram] | None = None) -> StageRecord:
+        """Put back a stored stage output (reopening a session) so that it counts as done, not stale."""
+        if stage not in STAGES:
+            raise ValueError(f"unknown stage {stage!r}; expected one of {', '.join(STAGES)}")
+        self.outputs[stage] = output
+        if stage == "constraints":
+            self.programs = list(programs or [output])
+            if getattr(output, "origin", "vlm") != "vlm":
+                self._edited_source = output.source
+        self._versions[stage] = version
+        rec = StageRecord(stage=stage, state="done", backend=backend, params=self.stage_params(stage),
+                          fingerprint=self.fingerprint(stage), duration_s=duration_s, version=version, note=note)
+        self.records[stage] = rec
+        return rec
+
     @property
     def program(self) -> ConstraintProgram | None:
         return self.outputs.get("constraints")

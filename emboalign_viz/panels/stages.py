@@ -36,7 +36,9 @@ def row_markdown(row: StageRow) -> str:
     if row.state == "failed" and row.error:
         detail = f"**{_md_escape(row.error)[:240]}**"
     else:
-        detail = _md_escape(detail or "")[:160]
+        detail = _md_escape(detail or "")
+        if len(detail) > 70:
+            detail = detail[:68] + "…"
     backend = _md_escape(row.backend) if row.backend else ""
     return f"| {row.title} | {state} | `{backend}` | {detail} |" if backend else \
         f"| {row.title} | {state} | | {detail} |"

@@ -5,8 +5,21 @@ DESIGN.md section 6; the tasks, contact models and thresholds are written down i
 """
 
 from pipeline.config import TASKS
+from pipeline.sim._execute import SUCCESS_THRESHOLDS, execute
+from pipeline.sim._programs import recorded_program
 from pipeline.sim._render import observe
 from pipeline.sim._rollouts import SimPrivate, generate_rollouts, rendered_depth
 from pipeline.sim._world import WorldSpec, make_world
 
-__all__ = ["TASKS", "WorldSpec", "SimPrivate", "make_world", "observe", "generate_rollouts", "rendered_depth"]
+__all__ = [
+    "TASKS",
+    "WorldSpec",
+    "SimPrivate",
+    "SUCCESS_THRESHOLDS",
+    "make_world",
+    "observe",
+    "generate_rollouts",
+    "rendered_depth",
+    "execute",
+    "recorded_program",
+]

@@ -93,6 +93,12 @@ def settle(world: WorldSpec, poses: np.ndarray, m: int, max_tilt_deg: float = 25
     support under its centre (another object's top or the table). It never moves up by more than
     5 mm, so an object released inside another stays there."""
     T = poses[m].copy()
+    pts = geo.apply(T, world.objects[m].local_points())
+    for k, o in enumerate(world.objects):
+        if k != m:
+            loc = geo.apply(geo.inv_pose(poses[k]), pts)
+            if max(float(geo.penetration(p.kind, p.size, loc - np.array(p.offset)).max()) for p in o.parts) > 0.003:
+                return T  # stuck inside another object
     if geo.tilt_deg(T) <= max_tilt_deg:
         yaw = np.arctan2(T[1, 0], T[0, 0])
         T[:3, :3] = geo.rot_z(yaw)

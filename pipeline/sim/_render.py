@@ -63,6 +63,16 @@ class FrameState:
     gain: float = 1.0  # global brightness (a VGM's lighting flicker)
 
 
+@dataclass
+class Layer:
+    """A pre-rendered frame of the objects that stay still over a sequence."""
+
+    rgb: np.ndarray  # (H*W, 3) uint8
+    depth: np.ndarray  # (H*W,) float32
+    mask: np.ndarray  # (H*W,) int32
+    static_ids: frozenset[int]  # instance ids in the layer
+
+
 def _gripper_parts(width: float) -> list[tuple[tuple[float, ...], tuple[float, float, float], tuple[float, float, float]]]:
     """(box size, bottom-centre offset, colour) of the gripper's boxes in the TCP frame."""
     w = float(np.clip(width, 0.0, GRIPPER_OPEN))
@@ -196,19 +206,32 @@ class Renderer:
             cv2.fillConvexPoly(out, hull, 1, lineType=cv2.LINE_8, shift=4)
         return cv2.dilate(out, _KERNEL)
 
-    def render(self, st: FrameState, depth_only: bool = False) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+    def render(self, st: FrameState, depth_only: bool = False, layer: "Layer | None" = None) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
         """(rgb (H,W,3) uint8 or None, depth (H,W) float32 metres (0 = nothing), mask (H,W) int32).
 
-        The mask holds instance ids (0 = table/background, -1 = gripper).
+        The mask holds instance ids (0 = table/background, -1 = gripper). With a `layer` (the
+        objects that never move in this sequence, rendered once by `static_layer`), only the pixels
+        that the moving objects, the gripper or their shadow volumes can reach are cast again.
         """
         H, W = self.H, self.W
-        depth = self.table_depth.copy()
-        mask = np.zeros(H * W, dtype=np.int32)
-        rgb = None if depth_only else self.table_lit_u8.copy()
         parts, frames = self._assemble(st)
-        if parts:
-            cover = self._hull_mask([P for P, _, _, _ in parts])
+        if layer is None:
+            depth = self.table_depth.copy()
+            mask = np.zeros(H * W, dtype=np.int32)
+            rgb = None if depth_only else self.table_lit_u8.copy()
+            cover = self._hull_mask([P for P, _, _, _ in parts]) if parts else None
             idx = np.arange(H * W) if cover is None else np.flatnonzero(cover)
+        else:
+            depth, mask = layer.depth.copy(), layer.mask.copy()
+            rgb = None if depth_only else layer.rgb.copy()
+            moving = [np.concatenate([P, _shadow_points(P)]) for P, _, i, _ in parts if i not in layer.static_ids]
+            cover = self._hull_mask(moving) if moving else np.zeros((H, W), dtype=np.uint8)
+            idx = np.arange(H * W) if cover is None else np.flatnonzero(cover)
+            depth[idx] = self.table_depth[idx]
+            mask[idx] = 0
+            if rgb is not None:
+                rgb[idx] = self.table_lit_u8[idx]
+        if parts and len(idx):
             sizes = [len(P) for P, _, _, _ in parts]
             offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
             V = np.concatenate([P for P, _, _, _ in parts]).astype(np.float32)
@@ -229,7 +252,8 @@ class Renderer:
                 shadow = self._hull_mask([_shadow_points(P) for P, _, i, _ in parts
                                           if i != GRIPPER_ID or P[:, 2].min() < GRIPPER_SHADOW_BELOW])
                 if shadow is not None:
-                    sh = shadow.reshape(-1).astype(bool)
+                    sh = np.zeros(H * W, dtype=bool)
+                    sh[idx] = shadow.reshape(-1)[idx].astype(bool)
                     sh[hi] = False
                     rgb[sh] = self.table_shadow_u8[sh]
                 if len(hi):
@@ -245,6 +269,15 @@ class Renderer:
             lut = np.clip(np.round(np.arange(256) * st.gain), 0, 255).astype(np.uint8)
             rgb = cv2.LUT(rgb, lut)
         return rgb, depth, mask
+
+    def static_layer(self, st: FrameState, static: np.ndarray) -> "Layer":
+        """Render only the objects flagged in `static` (M,) bool, without gripper, for `render(layer=...)`."""
+        vis = np.asarray(static, dtype=bool) & (np.ones(len(static), bool) if st.visible is None else st.visible)
+        only = FrameState(poses=st.poses, deform=st.deform, visible=vis, T_world_ee=None, gain=1.0)
+        rgb, depth, mask = self.render(only)
+        ids = frozenset(int(m) + 1 for m in np.flatnonzero(static))
+        return Layer(rgb=rgb.reshape(-1, 3).copy(), depth=depth.reshape(-1).copy(), mask=mask.reshape(-1).copy(),
+                     static_ids=ids)
 
     def _shade(self, scene, hi, t, normals, pinst, pcol, frames) -> np.ndarray:
         d = self.dirs[hi]

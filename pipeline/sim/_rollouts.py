@@ -31,6 +31,12 @@ class RolloutTruth:
     gripper_width: np.ndarray  # (T,) metres
     gain: np.ndarray  # (T,) global brightness
 
+    def static_objects(self) -> np.ndarray:
+        """(M,) bool: objects whose pose, deformation and visibility never change in this rollout."""
+        return ((np.abs(self.poses - self.poses[:, :1]).max(axis=(1, 2, 3)) == 0)
+                & (np.abs(self.deform - self.deform[:, :1]).max(axis=(1, 2, 3)) == 0)
+                & (self.visible == self.visible[:, :1]).all(axis=1))
+
     def frame_state(self, t: int) -> FrameState:
         return FrameState(poses=self.poses[:, t], deform=self.deform[:, t], visible=self.visible[:, t],
                           T_world_ee=self.T_world_ee[t], gripper_width=float(self.gripper_width[t]),
@@ -113,25 +119,32 @@ def generate_rollouts(world: WorldSpec, n: int = 16, t: int = 48, seed: int = 0,
     if t < 2:
         raise ValueError(f"generate_rollouts: t should be >= 2, got {t}")
     ctx = ctx or StageContext()
-    labels = default_labels(n, _rng(world, seed, 0))
     renderer = renderer_for(world)
-    videos, truths = [], []
-    for i, label in enumerate(labels):
+    private = simulate_truth(world, n, t, seed)
+    videos = []
+    for i, truth in enumerate(private.rollouts):
         ctx.check()
         ctx.progress(i / n, f"rollout {i + 1}/{n}")
-        motion: Motion = script_rollout(world, t, label, _rng(world, seed, 1, i))
-        truth = RolloutTruth(label=label, params=motion.params, poses=motion.poses, deform=motion.deform,
-                             visible=motion.visible, T_world_ee=motion.ee, gripper_width=motion.width,
-                             gain=motion.gain)
         frames = np.empty((t, world.height, world.width, 3), dtype=np.uint8)
+        layer = renderer.static_layer(truth.frame_state(0), truth.static_objects())
         for k in range(t):
-            frames[k] = renderer.render(truth.frame_state(k))[0]
+            frames[k] = renderer.render(truth.frame_state(k), layer=layer)[0]
         videos.append(frames)
-        truths.append(truth)
     ctx.progress(1.0, f"{n} rollouts")
-    private = SimPrivate(task=world.task, world_seed=world.seed, seed=int(seed), n_frames=int(t),
-                         object_names=world.object_names, rollouts=tuple(truths))
     return videos, private
+
+
+def simulate_truth(world: WorldSpec, n: int, t: int, seed: int = 0) -> SimPrivate:
+    """The ground truth `generate_rollouts` renders (the same labels and motions), without frames."""
+    labels = default_labels(n, _rng(world, seed, 0))
+    truths = []
+    for i, label in enumerate(labels):
+        motion: Motion = script_rollout(world, t, label, _rng(world, seed, 1, i))
+        truths.append(RolloutTruth(label=label, params=motion.params, poses=motion.poses, deform=motion.deform,
+                                   visible=motion.visible, T_world_ee=motion.ee, gripper_width=motion.width,
+                                   gain=motion.gain))
+    return SimPrivate(task=world.task, world_seed=world.seed, seed=int(seed), n_frames=int(t),
+                      object_names=world.object_names, rollouts=tuple(truths))
 
 
 def rendered_depth(world: WorldSpec, private: SimPrivate, i: int) -> np.ndarray:
@@ -142,9 +155,10 @@ def rendered_depth(world: WorldSpec, private: SimPrivate, i: int) -> np.ndarray:
     renderer = renderer_for(world)
     T = truth.poses.shape[1]
     out = np.empty((T, world.height, world.width), dtype=np.float32)
+    layer = renderer.static_layer(truth.frame_state(0), truth.static_objects())
     for k in range(T):
-        out[k] = renderer.render(truth.frame_state(k), depth_only=True)[1]
+        out[k] = renderer.render(truth.frame_state(k), depth_only=True, layer=layer)[1]
     return out
 
 
-__all__ = ["SimPrivate", "RolloutTruth", "generate_rollouts", "rendered_depth", "default_labels", "LABELS"]
+__all__ = ["SimPrivate", "RolloutTruth", "generate_rollouts", "rendered_depth", "simulate_truth", "default_labels", "LABELS"]

@@ -294,6 +294,7 @@ def _press(world, s, tm, rng, label, prm):
     w = np.full(len(s), 0.004)
     w[before] = GRIPPER_OPEN + (0.004 - GRIPPER_OPEN) * mo.smooth(s[before] / s_c)
     prm["contact_along"] = float(along)
+    prm["t_grasp"] = int(np.searchsorted(s, s_c))  # first contact with the arm
     return poses, ee, w
 
 
@@ -426,7 +427,7 @@ def _teleport(world, s, tm, rng, poses, ee, prm, mover):
         k = int(np.clip(k, 1, np.searchsorted(s, prm.get("strike_start", 1.0)) - 1))
     elif task == "open-lid":
         phi = np.radians(prm["direction_deg"])
-        jump = np.array([np.cos(phi), np.sin(phi), 0.0]) * (1 if rng.uniform() < 0.5 else -1) * rng.uniform(0.08, 0.12)
+        jump = np.array([np.cos(phi), np.sin(phi), 0.0]) * (1 if rng.uniform() < 0.5 else -1) * rng.uniform(0.10, 0.13)
     elif task == "pour":
         jump = _rand_dir(rng) * rng.uniform(0.12, 0.16)
     else:
@@ -509,7 +510,7 @@ def script_rollout(world: WorldSpec, T: int, label: str, rng: np.random.Generato
         k = int(np.clip(np.searchsorted(s, rng.uniform(tm.s_carry + 0.1, tm.s_release - 0.2)), 1, T - 1))
         visible[ref, k:] = False
         prm.update({"object": world.reference_object, "frame": k})
-    prm["t_grasp"] = int(np.searchsorted(s, tm.s_grasp)) if world.task != "press" else int(np.argmax(w < GRIPPER_OPEN / 2))
+    prm.setdefault("t_grasp", int(np.searchsorted(s, tm.s_grasp)))
     amp, freq, ph = rng.uniform(0.005, 0.02), rng.uniform(0.5, 2.0), rng.uniform(0, 2 * np.pi)
     gain = 1.0 + amp * (np.sin(2 * np.pi * freq * s + ph) - np.sin(ph))
     return Motion(poses=poses, deform=deform, visible=visible, ee=ee, width=w, gain=gain, params=prm)

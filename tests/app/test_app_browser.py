@@ -60,3 +60,29 @@ def test_two_pages_keep_their_own_frame(make_app, browser_context_factory, artif
     assert app.state.selected_rollout(v1.client_id) == 2 and app.state.selected_rollout(v2.client_id) == 0
     p1.screenshot(path=str(artifacts / "app-page1.png"))
     p2.screenshot(path=str(artifacts / "app-page2.png"))
+
+
+def test_real_demo_page(tmp_path, server, browser_context_factory, artifacts):
+    """The embedded tabletop in the browser: the observation cloud, then every stage the pipeline runs."""
+    from pipeline.config import PipelineConfig
+
+    from emboalign_viz.app import serve
+    from emboalign_viz.app_cli import demo_state
+
+    state = demo_state(store=tmp_path, config=PipelineConfig(n_rollouts=6, n_frames=24))
+    app = serve(state, server, url=f"http://127.0.0.1:{server.get_port()}")
+    try:
+        ctx = browser_context_factory()
+        page = _open_page(ctx, app.url)
+        page.get_by_role("button", name="Run all").first.click()
+        assert wait_for(lambda: state.busy, 5) or state.trial.next_stage() is None
+        assert state.wait_idle(120)
+        assert wait_for(lambda: len(app.views) == 1, 5)
+        view = next(iter(app.views.values()))
+        view.time.set_frame(12)
+        time.sleep(1.0)
+        page.screenshot(path=str(artifacts / "app-real-demo.png"))
+        assert state.trial.state("rollouts") in ("done", "reused")
+    finally:
+        app._stop.set()
+        state.close()

@@ -259,3 +259,44 @@ def test_busy_port_is_an_error_and_public_host_warns(server, capsys):
         assert url.startswith("http://127.0.0.1:")
     finally:
         s2.stop()
+
+
+def test_session_picker_opens_a_stored_session(make_app, tmp_path):
+    import io
+
+    from emboalign_viz import app_cli
+
+    built = make_app()
+    built.view_for_server().stages.all_button.value = True
+    assert built.state.wait_idle(30)
+    root = built.state.session.path.parent
+    picker_app = app_cli.app(root, port=0, block=False, out=io.StringIO())
+    try:
+        assert picker_app.state is None
+        assert picker_app.picker.pick.value.startswith(built.state.session.session_id)
+        assert picker_app.picker.open_selected()
+        assert picker_app.state is not None
+        assert picker_app.state.trial.state("execute") == "done"
+    finally:
+        picker_app.close()
+
+
+def test_demo_command_prints_the_url_and_refuses_a_busy_port(tmp_path, server):
+    import io
+
+    from emboalign_viz import app_cli
+
+    with pytest.raises(app_cli.PortBusy, match="is busy"):
+        app_cli.demo(port=server.get_port(), store=tmp_path, block=False, out=io.StringIO())
+    out = io.StringIO()
+    demo = app_cli.open_session  # a stored session opened at a rollout and frame
+    from emboalign_viz.store import SessionStore
+
+    sess = SessionStore(tmp_path).create(SyntheticTrial().config, "synthetic", task="stack")
+    app = demo(sess.path, port=0, rollout=1, frame=2, block=False, out=out)
+    try:
+        assert "open http://127.0.0.1:" in out.getvalue()
+        assert app.initial_rollout == 1 and app.initial_frame == 2
+        assert all(app.state.trial.state(s) == "not-run" for s in STAGES)
+    finally:
+        app.close()

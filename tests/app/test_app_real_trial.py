@@ -1,0 +1,67 @@
+"""The app on a real Trial of the embedded tabletop (small N and T), and reopening a stored run."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.config import PipelineConfig
+from pipeline.types import STAGES
+
+from emboalign_viz.app_state import trial_from_session
+from emboalign_viz.panels.stages import STATE_LABELS
+
+SMALL = dict(n_rollouts=6, n_frames=24)
+
+
+def test_demo_session_then_run_all_in_the_app(tmp_path, server):
+    from emboalign_viz.app import serve
+    from emboalign_viz.app_cli import demo_state
+
+    state = demo_state(store=tmp_path, config=PipelineConfig(**SMALL))
+    app = serve(state, server, url="")
+    try:
+        # The demo starts with the observation loaded and every later stage pending.
+        assert state.trial.state("observation") == "done"
+        assert all(state.trial.state(s) == "not-run" for s in STAGES[1:])
+        view = app.view_for_server()
+        assert app.shared.cloud is not None
+        assert app.shared.cloud.points.shape[0] > 0.5 * 320 * 240  # the full observation cloud
+        view.stages.all_button.value = True
+        assert state.wait_idle(240)
+        table = view.stages.table.content
+        for s in STAGES:
+            st = state.trial.state(s)
+            assert st in ("done", "reused", "failed", "skipped", "not-run"), (s, st)
+            if st == "failed":  # a stage the pipeline cannot run yet says why
+                assert state.trial.records[s].error and STATE_LABELS["failed"] in table
+        if state.trial.state("rollouts") == "done":
+            assert view.rollouts.gallery.visible
+            assert len(view.rollouts.select.options) == SMALL["n_rollouts"]
+        if state.trial.state("selection") == "done":
+            assert "Rollout" in view.rollouts.decision.content
+    finally:
+        app._stop.set()
+        state.close()
+
+
+def test_open_a_headless_run_shows_what_ran(tmp_path):
+    from emboalign_viz.runner import run_headless
+    from emboalign_viz.store import Session
+
+    summary = run_headless(PipelineConfig(**SMALL), store=tmp_path, rerun=False)
+    session = Session.load(summary["session"])
+    trial = trial_from_session(session)
+    try:
+        seen_gap = False
+        for s in STAGES:
+            rec = session.latest_record(s)
+            stored = None if rec is None else rec.state
+            got = trial.state(s)
+            if stored == "done" and not seen_gap:
+                assert got == "done", s
+            else:
+                seen_gap = True
+                assert got in ("not-run", "failed"), (s, got)
+        assert trial.state("observation") == "done"
+    finally:
+        trial.close()

@@ -1,0 +1,56 @@
+"""The recorded constraint programs: clean rollouts satisfy them, every defect violates one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.sim import TASKS, make_world, observe, recorded_program
+from pipeline.sim._rollouts import simulate_truth
+
+from .helpers import compile_program, program_values, simple_keypoints
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_program_shape_and_metadata(task):
+    w = make_world(task, 0)
+    kp = simple_keypoints(observe(w))
+    src, meta = recorded_program(w, kp)
+    fns = compile_program(src)
+    assert 4 <= len(fns) <= 6
+    assert any("subgoal" in n for n in fns) and any("path" in n for n in fns)
+    assert "def keypoint_distance_change(" in src and "keypoint_distance_change(keypoints" in src
+    assert all(f.__doc__ and "\n" not in f.__doc__.strip() for f in fns.values())
+    assert "import" not in src and "__" not in src
+    g = meta["grasp_keypoint"]
+    assert kp.object_names[g] == w.grasp_object and meta["grasp_keypoints"] == [g]
+    assert meta["num_stages"] == 1 and len(meta["init_keypoint_positions"]) == kp.count
+    ee = kp.xyz[g]
+    assert all(np.isfinite(fn(ee, kp.xyz)) for fn in fns.values())
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_clean_satisfies_and_defects_violate(task):
+    w = make_world(task, 1)
+    kp = simple_keypoints(observe(w))
+    src, meta = recorded_program(w, kp)
+    priv = simulate_truth(w, 16, 20, seed=1)
+    for i, label in enumerate(priv.labels):
+        vals = program_values(w, priv, i, kp, src, meta)
+        violated = {k: v for k, v in vals.items() if v > 0}
+        if label == "clean":
+            assert not violated, (i, violated)
+        else:
+            assert violated, (i, label, vals)
+
+
+def test_keypoints_are_chosen_by_role_not_index():
+    w = make_world("stack", 0)
+    kp = simple_keypoints(observe(w))
+    order = np.arange(kp.count)[::-1]
+    shuffled = type(kp)(uv=kp.uv[order], xyz=kp.xyz[order], instance_ids=kp.instance_ids[order],
+                        object_names=tuple(kp.object_names[i] for i in order), kinds=tuple(kp.kinds[i] for i in order),
+                        annotated_rgb=kp.annotated_rgb, crowded=(), backend=kp.backend)
+    _, m1 = recorded_program(w, kp)
+    _, m2 = recorded_program(w, shuffled)
+    assert order[m2["grasp_keypoint"]] == m1["grasp_keypoint"]
