@@ -142,6 +142,7 @@ class Trial:
         self._edited_source: str | None = None
         self._vlm_meta: dict[str, Any] = {}
         self._cost_cache: dict[tuple[str, int], Any] = {}
+        self._keypoint_versions: list[Keypoints] = []  # every edited version, oldest first
         self._depth_cache: dict[int, np.ndarray] = {}
 
     # ------------------------------------------------------------------ public API
@@ -239,6 +240,20 @@ class Trial:
         self.outputs["constraints"] = prog
         self._record("constraints", "done", backend, 0.0, note=f"version {prog.version} ({origin})")
         return prog
+
+    def set_keypoints(self, keypoints: Keypoints, *, note: str = "edited") -> Keypoints:
+        """Store edited keypoints (moved, added, deleted, renumbered) as a new version.
+
+        Everything that reads keypoints (constraints, tracking, ...) becomes stale. The embedded
+        VLM writes its program again from the edited keypoints unless the user edited the program.
+        """
+        old = self.outputs.get("keypoints")
+        version = (old.version if old is not None else 0) + 1
+        kp = replace(keypoints, version=version)
+        self.outputs["keypoints"] = kp
+        self._keypoint_versions.append(kp)
+        self._record("keypoints", "done", "user", 0.0, note=f"version {version} ({note})")
+        return kp
 
     def restore(self, stage: str, output: Any, *, backend: str, version: int, duration_s: float = 0.0,
                 note: str = "", programs: list[ConstraintProgram] | None = None) -> StageRecord:
@@ -379,6 +394,9 @@ class Trial:
     def _stage_keypoints(self, ctx):
         from pipeline.keypoints import KeypointConfig, propose_keypoints
 
+        kp = self.outputs.get("keypoints")
+        if kp is not None and kp.version > 1:  # an edit stands until the user asks for a fresh proposal
+            return kp, "user", f"version {kp.version} (edited), {kp.count} keypoints"
         kp = propose_keypoints(self.outputs["observation"], KeypointConfig(), ctx)
         return kp, kp.backend, f"{kp.count} keypoints, {len(kp.crowded)} crowded label pairs"
 

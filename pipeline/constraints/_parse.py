@@ -100,6 +100,7 @@ class FunctionInfo:
     calls: set[str] = field(default_factory=set)  # module-level defs it calls (directly)
     error: str | None = None
     mutates: bool = False  # item assignment, augmented assignment or an `out=` keyword: may write its inputs
+    text: str | None = None  # its exact source lines when they hold this def alone (a cache key), else None
 
     @property
     def is_constraint_signature(self) -> bool:
@@ -237,6 +238,80 @@ class ParsedModule:
     constants: dict[str, Any]  # literal values of module-level constants (None if not a literal)
     tree: ast.Module | None
     error: str | None
+    # The top-level statements the worker runs, as (first line, exact source lines) in order: each
+    # chunk re-parses to the same statements (checked once per chunk text), so the worker can compile
+    # and cache them one by one with the user's line numbers. None: compile the whole source instead.
+    chunks: tuple[tuple[int, str], ...] | None = None
+
+
+_NEWLINE = re.compile(r"\r\n|\r|\n")  # the tokenizer's (and ast.get_source_segment's) line ends
+
+
+def _line_starts(source: str) -> list[int]:
+    return [0] + [m.end() for m in _NEWLINE.finditer(source)]
+
+
+def _lines(source: str, starts: list[int], first: int, last: int) -> str:
+    """Source lines first..last (1-based, inclusive), line ends included."""
+    return source[starts[first - 1] : starts[last] if last < len(starts) else len(source)]
+
+
+class _BoundedCache:
+    """A small thread-safe LRU dict for results that are pure functions of their key."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self._d: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            hit = self._d.get(key)
+            if hit is not None:
+                self._d.move_to_end(key)
+            return hit
+
+    def put(self, key, value) -> None:
+        with self._lock:
+            self._d[key] = value
+            while len(self._d) > self.size:
+                self._d.popitem(last=False)
+
+
+# (first line, chunk text) -> whether the text re-parses to the statements it was cut from.
+_CHUNK_OK = _BoundedCache(2048)
+# (first line, def text, module defs, module constants) -> (calls, error, mutates) of the body check.
+_BODY_CACHE = _BoundedCache(2048)
+
+
+def _chunk_ok(first: int, text: str, stmts: list[ast.stmt]) -> bool:
+    key = (first, text)
+    ok = _CHUNK_OK.get(key)
+    if ok is None:
+        try:
+            parsed = ast.parse("\n" * (first - 1) + text, filename="<program>", mode="exec").body
+            ok = len(parsed) == len(stmts) and all(
+                a.lineno == b.lineno and a.end_lineno == b.end_lineno and ast.dump(a) == ast.dump(b)
+                for a, b in zip(parsed, stmts)
+            )
+        except (SyntaxError, ValueError, MemoryError, RecursionError):
+            ok = False
+        _CHUNK_OK.put(key, ok)
+    return ok
+
+
+def _chunks(source: str, tree: ast.Module) -> tuple[list[tuple[int, str, list[ast.stmt]]], bool]:
+    """Top-level statements grouped by shared lines: [(first line, text, statements)], all verified."""
+    starts = _line_starts(source)
+    groups: list[list] = []
+    for stmt in tree.body:
+        if groups and stmt.lineno <= groups[-1][1]:
+            groups[-1][1] = max(groups[-1][1], stmt.end_lineno)
+            groups[-1][2].append(stmt)
+        else:
+            groups.append([stmt.lineno, stmt.end_lineno, [stmt]])
+    out = [(first, _lines(source, starts, first, last), stmts) for first, last, stmts in groups]
+    return out, all(_chunk_ok(first, text, stmts) for first, text, stmts in out)
 
 
 _CACHE: "OrderedDict[str, ParsedModule]" = OrderedDict()
@@ -272,12 +347,14 @@ def _analyze(source: str) -> ParsedModule:
     except (ValueError, MemoryError, RecursionError) as exc:
         return ParsedModule({}, {}, None, f"could not parse the program: {type(exc).__name__}: {exc}")
     try:
-        return _analyze_tree(tree)
+        return _analyze_tree(tree, source)
     except RecursionError:
         return ParsedModule({}, {}, None, "program is nested too deeply")
 
 
-def _analyze_tree(tree: ast.Module) -> ParsedModule:
+def _analyze_tree(tree: ast.Module, source: str) -> ParsedModule:
+    groups, verified = _chunks(source, tree)  # before anything below touches the tree
+    alone = {id(stmts[0]): text for _, text, stmts in groups if len(stmts) == 1} if verified else {}
     functions: dict[str, FunctionInfo] = {}
     constants: dict[str, Any] = {}
     constant_nodes: list[ast.Assign] = []
@@ -291,7 +368,7 @@ def _analyze_tree(tree: ast.Module) -> ParsedModule:
                     f"(first at line {functions[stmt.name].lineno})"
                 )
                 continue
-            info = FunctionInfo(stmt.name, stmt, stmt.lineno, _docstring(stmt), ())
+            info = FunctionInfo(stmt.name, stmt, stmt.lineno, _docstring(stmt), (), text=alone.get(id(stmt)))
             try:
                 _check_identifier(stmt.name, stmt, "function name")
                 if stmt.name in _reserved() or stmt.name in W.EXPLAINED_NAMES:
@@ -338,8 +415,17 @@ def _analyze_tree(tree: ast.Module) -> ParsedModule:
         except ProgramError as exc:
             errors.append(str(exc))
         seen.add(stmt.targets[0].id)
+    names_key = (frozenset(module_names), frozenset(const_names))
     for info in functions.values():
         if info.error:
+            continue
+        # The body check is a pure function of the def's exact text at its line and of the module's
+        # def and constant names: an edit re-checks only the defs it changed.
+        body_key = (info.lineno, info.text, names_key) if info.text is not None else None
+        hit = _BODY_CACHE.get(body_key) if body_key is not None else None
+        if hit is not None:
+            calls, info.error, info.mutates = hit
+            info.calls = set(calls)
             continue
         v = _FunctionValidator(info, module_names, const_names)
         try:
@@ -354,8 +440,16 @@ def _analyze_tree(tree: ast.Module) -> ParsedModule:
             )
         except ProgramError as exc:
             info.error = str(exc)
+        if body_key is not None:
+            _BODY_CACHE.put(body_key, (frozenset(info.calls), info.error, info.mutates))
+    chunks = None
+    if verified:
+        # What the worker runs: the kept statements (defs, constants) minus defs with errors, whose
+        # constraints are never evaluated and which nothing valid can reach.
+        run = {id(s) for s in kept if not (isinstance(s, ast.FunctionDef) and functions[s.name].error)}
+        chunks = tuple((first, text) for first, text, stmts in groups if any(id(s) in run for s in stmts))
     compiled = ast.Module(body=[_strip_annotations(s) for s in kept], type_ignores=[])
-    return ParsedModule(functions, constants, compiled, "; ".join(errors) or None)
+    return ParsedModule(functions, constants, compiled, "; ".join(errors) or None, chunks)
 
 
 def _strip_annotations(stmt: ast.stmt) -> ast.stmt:

@@ -259,14 +259,19 @@ def batched_function(fn: ast.FunctionDef) -> ast.FunctionDef:
     return ast.fix_missing_locations(new)
 
 
-_SOURCE_CACHE: dict[str, str] = {}
+_SOURCE_CACHE: dict[object, str] = {}
 
 
-def batched_source(functions: list[ast.FunctionDef]) -> str:
-    """Source text of the batched module; each function's rewrite is cached by its own code."""
+def batched_parts(functions: list[ast.FunctionDef], keys: list[str | None] | None = None) -> tuple[str, ...]:
+    """The batched form of each function as its own source text (each a complete def).
+
+    Each rewrite is cached by `keys[i]` when given (the def's exact source text: the rewrite is a
+    pure function of it), else by the function's `ast.dump`.
+    """
     parts = []
-    for fn in functions:
-        key = ast.dump(fn)
+    for i, fn in enumerate(functions):
+        key = keys[i] if keys is not None and keys[i] is not None else None
+        key = ("text", key) if key is not None else ("dump", ast.dump(fn))
         text = _SOURCE_CACHE.get(key)
         if text is None:
             text = ast.unparse(batched_function(fn))
@@ -274,4 +279,9 @@ def batched_source(functions: list[ast.FunctionDef]) -> str:
                 _SOURCE_CACHE.clear()
             _SOURCE_CACHE[key] = text
         parts.append(text)
-    return "\n\n".join(parts) + "\n"
+    return tuple(parts)
+
+
+def batched_source(functions: list[ast.FunctionDef], keys: list[str | None] | None = None) -> str:
+    """Source text of the batched module (see `batched_parts`)."""
+    return "\n\n".join(batched_parts(functions, keys)) + "\n"

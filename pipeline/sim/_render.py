@@ -252,8 +252,11 @@ class Renderer:
                 shadow = self._hull_mask([_shadow_points(P) for P, _, i, _ in parts
                                           if i != GRIPPER_ID or P[:, 2].min() < GRIPPER_SHADOW_BELOW])
                 if shadow is not None:
-                    sh = np.zeros(H * W, dtype=bool)
-                    sh[idx] = shadow.reshape(-1)[idx].astype(bool)
+                    if layer is None:
+                        sh = shadow.reshape(-1).astype(bool)
+                    else:  # outside the moving cover the layer already has the static shadows
+                        sh = np.zeros(H * W, dtype=bool)
+                        sh[idx] = shadow.reshape(-1)[idx].astype(bool)
                     sh[hi] = False
                     rgb[sh] = self.table_shadow_u8[sh]
                 if len(hi):
