@@ -18,6 +18,8 @@ import viser
 
 from emboalign_viz.app_state import AppState
 from emboalign_viz.panels import ClientScene, RolloutsPanel, SharedScene, StageBar, TimeControls
+from emboalign_viz.panels.annotate import AnnotatePanel, open_in_app
+from emboalign_viz.panels.keypoints import KeypointsPanel
 
 PLAYBACK_TICK_S = 1.0 / 30.0
 
@@ -66,6 +68,11 @@ class ClientView:
         self.side_panel = gui.add_panel()
         with self.side_panel.add_tab("Rollouts", viser.Icon.MOVIE):
             self.rollouts = RolloutsPanel(gui, self.state, client_id, on_select=self.select_rollout)
+        with self.side_panel.add_tab("Keypoints", viser.Icon.POINT):
+            self.keypoints = KeypointsPanel(gui, self.state, self.notify)
+        with self.side_panel.add_tab("Annotate", viser.Icon.TAG):
+            self.annotate = AnnotatePanel(gui, self.state, client_id, self.notify,
+                                          open_session=lambda path: open_in_app(self.app, path))
         self.side_panel.dock_left()
         self.side_panel.set_width(480)
         self.scene = ClientScene(target.scene, self.state, client_id, prefix=f"/client{client_id}")
@@ -82,6 +89,8 @@ class ClientView:
             self.stages.update()
         elif kind == "outputs":
             self.update_all()
+        elif kind == "annotations":
+            self.annotate.update()
 
     def update_all(self) -> None:
         with self._lock:
@@ -92,6 +101,8 @@ class ClientView:
             self.stages.update()
             self.time.update()
             self.rollouts.update()
+            self.keypoints.update()
+            self.annotate.update()
             self.scene.update()
 
     # ---- user actions -------------------------------------------------------------------------
@@ -101,6 +112,7 @@ class ClientView:
         with self._lock:
             self.state.client(self.client_id).rollout = int(i)
             self.rollouts.redraw_selection()
+            self.annotate.follow_view()
             self.scene.update()
 
     def step_rollout(self, d: int) -> None:
@@ -117,6 +129,7 @@ class ClientView:
     def _frame_changed(self, t: int) -> None:
         with self._lock:
             self.rollouts.redraw_frame()
+            self.annotate.follow_view()
             self.scene.redraw_frame()
 
     def _next_stage(self) -> None:
@@ -154,7 +167,7 @@ class ClientView:
 
     def remove(self) -> None:
         self._unsubscribe()
-        for p in (self.time, self.stages, self.rollouts, self.scene):
+        for p in (self.time, self.stages, self.rollouts, self.keypoints, self.annotate, self.scene):
             p.remove()
         self.session_folder.remove()
         self.side_panel.remove()

@@ -84,6 +84,7 @@ class AppState:
         self._recording_files: list[str] = []
         self._closed = False
         self.last_error: str | None = None
+        self.edit_results: list = []  # program_edits.EditResult of every applied edit, oldest first
         self._recorder = None
         if session is not None:
             from emboalign_viz.runner import SessionRecorder
@@ -235,6 +236,27 @@ class AppState:
         self._notify("stages")
         return True, f"queued {job}" + (f" from {stage}" if stage else "")
 
+    def submit_edit(self, label: str, edit: Callable[[], Any]) -> tuple[bool, str]:
+        """Queue an edit of the session data (e.g. `Trial.set_keypoints`) to run on the worker thread.
+
+        It runs between stages, never beside one, and listeners are told "outputs" after it; an
+        exception it raises is kept in `last_error`. Refused like `submit` while the worker is busy.
+        """
+        with self._lock:
+            if self._closed:
+                return False, "the session is closed"
+            if self._busy:
+                return False, f"busy: {self._running or 'a job'} is running; press Cancel or wait"
+            self._busy = True
+            self._cancel = threading.Event()
+        self._jobs.put(("edit", edit))
+        self._notify("stages")
+        return True, f"queued {label}"
+
+    def changed(self, kind: str) -> None:
+        """Tell every listener that `kind` changed (data kept beside the trial, e.g. "annotations")."""
+        self._notify(kind)
+
     def cancel(self) -> bool:
         """Ask the running stage to stop at its next check; False if nothing runs."""
         with self._lock:
@@ -266,6 +288,11 @@ class AppState:
                         self._run_one(s)
                 elif job == "stage":
                     self._run_one(stage)
+                elif job == "edit":
+                    stage()
+                    self._notify("outputs")
+                elif job == "program_edit":
+                    self._run_program_edit(stage)
                 else:
                     if job == "rerun_from":
                         # Forget `stage` and what follows; everything before it is reused (and says so).
@@ -279,9 +306,34 @@ class AppState:
                 self.last_error = f"{type(e).__name__}: {e}"
             finally:
                 with self._lock:
-                    self._busy = False
+                    self._busy = not self._jobs.empty()  # program edits queue up behind each other
                     self._running = None
                 self._notify("stages")
+
+    def submit_program_edit(self, edit) -> tuple[bool, str]:
+        """Queue a constraint-program / eps / lambda edit (`program_edits.ProgramEdit`).
+
+        Unlike `submit`, an edit is never refused while the worker is busy: edits from several
+        browsers queue and apply in order, each a version of its own (none is lost), the last one
+        applied active. Listeners are told "program" once it is applied (`edit_results[-1]`).
+        """
+        with self._lock:
+            if self._closed:
+                return False, "the session is closed"
+            self._busy = True
+            self._jobs.put(("program_edit", edit))
+        self._notify("stages")
+        return True, "queued the edit"
+
+    def _run_program_edit(self, edit) -> None:
+        from emboalign_viz.program_edits import apply_edit
+
+        with self._lock:
+            self._cancel = threading.Event()
+        result = apply_edit(self.trial, edit, self._run_one)
+        with self._lock:
+            self.edit_results.append(result)
+        self._notify("program")
 
     def _run_one(self, stage: str) -> StageRecord:
         with self._lock:

@@ -27,6 +27,7 @@ class KeypointConfig:
     interior_per_mask: int = 2  # interior samples per mask
     extrema: bool = True  # add top-, bottom-, left-, right-most pixels of the mask
     erode_px: int = 3  # interior samples come from the mask eroded by this much (if anything is left)
+    extremum_inset_px: int = 2  # extrema are taken on the mask eroded by this much
     min_separation_px: float = 8.0  # keypoints of one mask closer than this are merged (the first kept)
     min_mask_px: int = 40  # masks with fewer pixels are skipped
     max_keypoints: int = 24  # at most this many in all (interior samples first, round-robin over masks)
@@ -62,7 +63,14 @@ def propose_keypoints(
         kept: list[tuple[float, float, str]] = []
         pts = [(u, v, "interior") for u, v in _interior_samples(mask, config.interior_per_mask, config.erode_px)]
         if config.extrema:
-            pts += [(u, v, "extremum") for u, v in _extrema(mask)]
+            # Extrema of the slightly eroded mask: a keypoint exactly on the silhouette samples the
+            # background's depth as often as the object's once the video moves it.
+            inner = mask
+            if config.extremum_inset_px > 0:
+                k = 2 * config.extremum_inset_px + 1
+                er = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+                inner = er if er.sum() >= 4 else mask
+            pts += [(u, v, "extremum") for u, v in _extrema(inner)]
         for u, v, kind in pts:
             if all(np.hypot(u - ku, v - kv) >= config.min_separation_px for ku, kv, _ in kept):
                 kept.append((u, v, kind))

@@ -57,6 +57,11 @@ def _source(edit: int) -> str:
     return f"OFFSET = {0.02 + 0.001 * edit!r}\n" + BENCH_PROGRAM
 
 
+def _body_edit_source(edit: int) -> str:
+    """An edit inside one def's body (the holder height), not of a module constant."""
+    return _source(-1).replace("target = center + np.array([0, 0, 0.1])", f"target = center + np.array([0, 0, {0.1 + 0.001 * edit!r}])")
+
+
 def _rollouts(n: int, t: int, k: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     start = rng.uniform([-0.2, -0.3, 0.0], [0.6, 0.3, 0.3], size=(n, 1, k, 3))
@@ -89,46 +94,89 @@ def _costs(program, values: np.ndarray) -> list[float]:
 def bench_rescore(n: int = 32, t: int = 48, repeats: int = 5, k: int = 12) -> dict:
     """Time one full recompute of N rollouts' costs through the sandbox against a Python loop.
 
-    One recompute = parse the edited program (a new version), compile, verify and evaluate it in the
-    worker on all N*T rows in one round trip, then Eq. 2 per rollout. The baseline calls the same
-    functions once per (rollout, timestep) in this process on trusted exec'd code, then the same Eq. 2.
+    One recompute = parse the edited program (a new version), validate, compile, load, verify and
+    evaluate it in the worker on all N*T rows in one round trip, then Eq. 2 for every rollout. The
+    lifted rollouts were uploaded to the worker once when they were made (`Sandbox.put_inputs`), so an
+    edit sends the program and a reference only. The baseline calls the same functions once per
+    (rollout, timestep) in this process on trusted exec'd code, then the same Eq. 2.
+
+    Also reported: `ms_same_version` (the same program again), `ms_arrays` (an edit, sending the
+    arrays with `Sandbox.evaluate` as before) and `ms_body_edit` (an edit inside a def, not of a
+    module constant).
     """
     ee, kp = _rollouts(n, t, k)
     grasped = np.zeros(k, bool)
     grasped[[0, 1]] = True
-    times, cached, base_times = [], [], []
+    times, cached, base_times, array_times, body_times = [], [], [], [], []
     equal = exact = True
     max_diff = 0.0
     vectorized = True
+    flat_ee, flat_kp = ee.reshape(n * t, 3), kp.reshape(n * t, k, 3)
+    version = 1
     with Sandbox(SandboxConfig()) as sb:
-        sb.evaluate(parse_program(_source(-1), metadata=BENCH_METADATA), ee[0], kp[0], grasped)  # worker warm
+        inputs = sb.put_inputs(ee, kp, key="bench-rollouts")  # once, when the rollouts are lifted
+        sb.rescore(parse_program(_source(-1), metadata=BENCH_METADATA), inputs, grasped)  # worker warm
         for r in range(repeats):
+            checks = []
+            # An edit: new version, resident rollouts.
             src = _source(r)
+            version += 1
             t0 = time.perf_counter()
-            program = parse_program(src, version=r + 2, parent_version=r + 1, origin="edit", metadata=BENCH_METADATA)
-            res = sb.evaluate(program, ee.reshape(n * t, 3), kp.reshape(n * t, k, 3), grasped)
+            program = parse_program(src, version=version, parent_version=version - 1, origin="edit", metadata=BENCH_METADATA)
+            rs = sb.rescore(program, inputs, grasped)
+            values = rs.result.values.reshape(n, t, -1)
+            costs = [c.total for c in rs.costs]
+            times.append(time.perf_counter() - t0)
+            checks.append((src, program, rs.result, values, costs))
+            # The same version again.
+            t0 = time.perf_counter()
+            sb.rescore(program, inputs, grasped)
+            cached.append(time.perf_counter() - t0)
+            # An edit sending the arrays (`evaluate`, as `rollout_costs` does today).
+            src = _source(r + repeats)
+            version += 1
+            t0 = time.perf_counter()
+            program = parse_program(src, version=version, parent_version=version - 1, origin="edit", metadata=BENCH_METADATA)
+            res = sb.evaluate(program, flat_ee, flat_kp, grasped)
             values = res.values.reshape(n, t, -1)
             costs = _costs(program, values)
-            times.append(time.perf_counter() - t0)
+            array_times.append(time.perf_counter() - t0)
+            checks.append((src, program, res, values, costs))
+            # An edit inside a def's body.
+            src = _body_edit_source(r)
+            version += 1
             t0 = time.perf_counter()
-            res2 = sb.evaluate(program, ee.reshape(n * t, 3), kp.reshape(n * t, k, 3), grasped)
-            _costs(program, res2.values.reshape(n, t, -1))
-            cached.append(time.perf_counter() - t0)
+            program = parse_program(src, version=version, parent_version=version - 1, origin="edit", metadata=BENCH_METADATA)
+            rs = sb.rescore(program, inputs, grasped)
+            values = rs.result.values.reshape(n, t, -1)
+            costs = [c.total for c in rs.costs]
+            body_times.append(time.perf_counter() - t0)
+            checks.append((src, program, rs.result, values, costs))
+            # The baseline, on the first edit's program.
+            src0, program0 = checks[0][0], checks[0][1]
             t0 = time.perf_counter()
-            ref = _loop_values(src, ee, kp, grasped, program.names)
-            ref_costs = _costs(program, ref)
+            ref = _loop_values(src0, ee, kp, grasped, program0.names)
+            ref_costs = _costs(program0, ref)
             base_times.append(time.perf_counter() - t0)
-            vectorized &= res.vectorized and not res.errors
-            equal &= bool(np.allclose(values, ref, rtol=1e-12, atol=1e-12)) and np.allclose(costs, ref_costs, rtol=1e-12)
-            exact &= bool(np.array_equal(values, ref))
-            max_diff = max(max_diff, float(np.max(np.abs(values - ref))))
+            for i, (src, program, res, values, costs) in enumerate(checks):
+                if i:
+                    ref = _loop_values(src, ee, kp, grasped, program.names)
+                    ref_costs = _costs(program, ref)
+                vectorized &= res.vectorized and not res.errors
+                equal &= bool(np.allclose(values, ref, rtol=1e-12, atol=1e-12)) and np.allclose(costs, ref_costs, rtol=1e-12)
+                exact &= bool(np.array_equal(values, ref)) and costs == ref_costs
+                max_diff = max(max_diff, float(np.max(np.abs(values - ref))))
     ms = statistics.median(times) * 1e3
     base = statistics.median(base_times) * 1e3
+    arrays = statistics.median(array_times) * 1e3
     return {
         "ms": round(ms, 3),
         "ms_same_version": round(statistics.median(cached) * 1e3, 3),
+        "ms_arrays": round(arrays, 3),
+        "ms_body_edit": round(statistics.median(body_times) * 1e3, 3),
         "baseline_ms": round(base, 3),
         "speedup": round(base / ms, 2),
+        "speedup_arrays": round(base / arrays, 2),
         "n": n,
         "t": t,
         "constraints": len(program.names),
@@ -138,4 +186,5 @@ def bench_rescore(n: int = 32, t: int = 48, repeats: int = 5, k: int = 12) -> di
         "max_abs_diff": max_diff,
         "vectorized": bool(vectorized),
         "baseline": "in-process Python loop over (rollout, timestep) on trusted exec'd code, real numpy",
+        "inputs": "rollouts resident in the worker (Sandbox.put_inputs once); ms_arrays sends them per call",
     }

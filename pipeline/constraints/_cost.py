@@ -95,36 +95,50 @@ def spatial_costs(
         raise ValueError(f"Shape of values should be (N, T, {len(names)}), got {values.shape}.")
     if mask.shape != values.shape[1:]:
         raise ValueError(f"Shape of mask should be {values.shape[1:]}, got {mask.shape}.")
-    n = values.shape[0]
+    n, T, C = values.shape
     rollouts = list(range(n)) if rollouts is None else list(rollouts)
     failed = np.isnan(values)
     scoped = np.where(mask[None] & ~failed, values, -np.inf)  # (N, T, C)
     hinge = np.maximum(scoped, 0.0)
-    cost = np.sum(hinge * hinge, axis=1)  # (N, C)
-    failed_any = failed.any(axis=1)
+    cost = np.sum(hinge * hinge, axis=1).tolist()  # (N, C)
+    failed_any = failed.any(axis=1).tolist()
     failed_in = (failed & mask[None]).any(axis=1)
-    violated = (scoped > 0).any(axis=1)
-    vmax = scoped.max(axis=1) if values.shape[1] else np.full(cost.shape, -np.inf)
+    failed_in_any = failed_in.any(axis=1).tolist()
+    failed_in = failed_in.tolist()
+    positive = scoped > 0
+    vmax = scoped.max(axis=1).tolist() if T else np.full((n, C), -np.inf).tolist()
+    # Timesteps in scope with a positive value, of every (rollout, constraint), from one nonzero().
+    ii, cc, tt = np.nonzero(positive.transpose(0, 2, 1))
+    where: dict[tuple[int, int], tuple[int, ...]] = {}
+    if ii.size:
+        flat = ii * C + cc
+        cut = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+        heads = np.concatenate(([0], cut)).tolist()
+        ends = heads[1:] + [int(flat.size)]
+        flat_l, tt_l = flat.tolist(), tt.tolist()
+        for a, b in zip(heads, ends):
+            where[divmod(flat_l[a], C)] = tuple(tt_l[a:b])
     out = []
     for i in range(n):
         per: dict[str, float] = {}
         violations: list[Violation] = []
         errs: dict[str, str] = {}
+        fa, fi, ci, vi = failed_any[i], failed_in[i], cost[i], vmax[i]
         for c, name in enumerate(names):
-            if failed_any[i, c]:
+            if fa[c]:
                 why = (errors or {}).get(name) or f"{name}: no value (NaN)"
-                if failed_in[i, c]:
+                if fi[c]:
                     ts = np.flatnonzero(failed[i, :, c] & mask[:, c])
                     errs[name] = f"{why} -> counted as violated (cost inf) at t = {_ts(ts)}"
                     per[name] = math.inf
                     violations.append(Violation(name, tuple(ts.tolist()), math.inf, math.inf))
                     continue
                 errs[name] = f"{why} at t = {_ts(np.flatnonzero(failed[i, :, c]))} (outside its scope; not counted)"
-            per[name] = float(cost[i, c])
-            if violated[i, c]:
-                ts = np.flatnonzero(scoped[i, :, c] > 0)
-                violations.append(Violation(name, tuple(ts.tolist()), float(vmax[i, c]), per[name]))
-        total = math.fsum(per.values()) if not failed_in[i].any() else math.inf
+            per[name] = ci[c]
+            ts = where.get((i, c))
+            if ts is not None:
+                violations.append(Violation(name, ts, vi[c], ci[c]))
+        total = math.fsum(per.values()) if not failed_in_any[i] else math.inf
         out.append(
             RolloutCost(
                 rollout=rollouts[i], total=total, per_constraint=per, values=values[i].copy(),

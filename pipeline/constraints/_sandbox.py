@@ -4,13 +4,21 @@ Why a process: signal timers only work on the main thread and a memory rlimit wo
 server (DESIGN.md section 4). The worker is a fresh interpreter (`python -I`, minimal environment),
 not a fork of a threaded server, and not a multiprocessing child either: those re-import the app's
 `__main__` on every respawn and exchange pickles in both directions; here only the trusted parent
-sends pickles and the worker answers with JSON plus raw float64 bytes.
+sends pickles (the input arrays follow them as raw bytes) and the worker answers with JSON plus raw
+float64 bytes.
+
+Resident inputs: `put_inputs` uploads rollouts once (when they are lifted) and returns a handle;
+`evaluate_inputs` / `rescore` then send only the program (loaded in the same round trip) and a
+reference. The parent keeps the arrays, so a respawned worker (after a time-out or a crash) gets
+them again transparently on the next call.
 """
 
 from __future__ import annotations
 
 import ast
+import dataclasses
 import hashlib
+import itertools
 import json
 import os
 import pickle
@@ -29,7 +37,7 @@ import numpy as np
 
 from pipeline.types import ConstraintProgram
 
-from . import _parse, _transform
+from . import _cost, _parse, _transform
 
 _HERE = Path(__file__).resolve().parent
 _BOOT = (
@@ -48,6 +56,7 @@ class SandboxConfig:
     start_timeout_s: float = 30.0  # how long a (re)started worker may take to come up
     verify_rows: int = 4  # rows on which a batched function is checked against the scalar one
     max_programs: int = 32  # compiled program versions cached in the worker
+    max_resident_mb: int = 64  # resident inputs (`put_inputs`) the worker keeps, least recently used out
     worker_stderr: bool = False  # pass the worker's stderr through (debugging)
 
 
@@ -62,6 +71,45 @@ class EvalResult:
     per_constraint_vectorized: dict[str, bool] | None = None
 
 
+_INPUT_IDS = itertools.count(1)
+
+
+@dataclass(frozen=True, eq=False)
+class ResidentInputs:
+    """A handle on inputs uploaded once with `Sandbox.put_inputs` (read-only copies kept here).
+
+    `rollouts` and `timesteps` are set when the inputs were given as (N, T, ...) rollouts.
+    """
+
+    key: str  # a label (yours, or made up); the wire id below is unique per handle
+    ee: np.ndarray  # (B, 3) float64, read-only
+    keypoints: np.ndarray  # (B, K, 3) float64, read-only
+    rollouts: int | None = None
+    timesteps: int | None = None
+    wire_id: str = ""
+
+    @property
+    def rows(self) -> int:
+        return int(self.ee.shape[0])
+
+    @property
+    def num_keypoints(self) -> int:
+        return int(self.keypoints.shape[1])
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.ee.nbytes + self.keypoints.nbytes)
+
+
+@dataclass(frozen=True)
+class Rescore:
+    """`Sandbox.rescore`: the raw evaluation and Eq. 2 of every rollout."""
+
+    result: EvalResult  # values (N*T, C)
+    costs: list  # list[RolloutCost], one per rollout
+    mask: np.ndarray  # (T, C) scope mask used
+
+
 def _grow_pipe(fd: int, size: int = 1 << 20) -> None:
     """Fewer round trips for a batch of a few hundred kB (Linux F_SETPIPE_SZ; a no-op elsewhere)."""
     try:
@@ -70,6 +118,13 @@ def _grow_pipe(fd: int, size: int = 1 << 20) -> None:
         fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), size)
     except (ImportError, OSError):
         pass
+
+
+def _check_shapes(ee: np.ndarray, keypoints: np.ndarray) -> None:
+    if ee.ndim != 2 or ee.shape[1] != 3:
+        raise ValueError(f"Shape of ee should be (B, 3), got {ee.shape}.")
+    if keypoints.ndim != 3 or keypoints.shape[2] != 3 or keypoints.shape[0] != ee.shape[0]:
+        raise ValueError(f"Shape of keypoints should be (B, K, 3) with B = {ee.shape[0]}, got {keypoints.shape}.")
 
 
 class _Died(Exception):
@@ -86,8 +141,10 @@ class _Compiled:
     names: tuple[str, ...]  # constraints that can run
     errors: dict[str, str]  # constraints that cannot, with why
     program_error: str | None
-    scalar_source: str  # the program text itself (line numbers in messages are the user's)
-    batched_source: str  # the rewritten functions (see _transform.py)
+    # The program text itself, or its top-level statements as (first line, text) chunks that the worker
+    # compiles (and caches) one by one; line numbers in messages are the user's either way.
+    scalar_source: str | tuple[tuple[int, str], ...]
+    batched_source: str | tuple[str, ...]  # the rewritten functions (see _transform.py), whole or one def each
     mutating: tuple[str, ...] = ()  # constraints that may write their inputs: they get copies
 
 
@@ -103,10 +160,11 @@ def compile_program(source: str) -> _Compiled:
     mutating = tuple(n for n in names if _parse.may_mutate(mod.functions, n))
     funcs = [s for s in mod.tree.body if isinstance(s, ast.FunctionDef) and not mod.functions[s.name].error]
     try:
-        batched = _transform.batched_source(funcs)
+        batched = _transform.batched_parts(funcs, [mod.functions[f.name].text for f in funcs])
     except Exception:  # noqa: BLE001 - no batched form: the worker loops
-        batched = ""
-    return _Compiled(key, names, errors, None, source, batched, mutating)
+        batched = ()
+    scalar = mod.chunks if mod.chunks is not None else source
+    return _Compiled(key, names, errors, None, scalar, batched, mutating)
 
 
 class Sandbox:
@@ -124,6 +182,8 @@ class Sandbox:
         self._buf = bytearray()
         self._ready = False
         self._loaded: set[str] = set()
+        self._resident: set[str] = set()  # wire ids of inputs the current worker holds
+        self._drops: list[str] = []  # wire ids to forget, sent with the next request
         self._compiled: OrderedDict[str, _Compiled] = OrderedDict()
         self._hung: dict[tuple[str, str], str] = {}  # (key, name) -> error of an earlier overrun
         self._closed = False
@@ -172,6 +232,8 @@ class Sandbox:
         self._buf = bytearray()
         self._ready = False
         self._loaded = set()
+        self._resident = set()
+        self._drops = []
 
     def _kill(self) -> None:
         proc, self._proc = self._proc, None
@@ -209,14 +271,16 @@ class Sandbox:
             self._ready = True
 
     # --- wire
-    def _send(self, msg) -> None:
+    def _send(self, msg, arrays: tuple[np.ndarray, ...] = ()) -> None:
+        """A pickled message, then the raw bytes of `arrays` (C-contiguous float64), in one request."""
         data = pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
+        raw = sum(a.nbytes for a in arrays)
         try:
             fd = self._proc.stdin.fileno()
-            os.write(fd, struct.pack(">I", len(data)))
-            view = memoryview(data)
-            while view:
-                view = view[os.write(fd, view) :]
+            for buf in (struct.pack(">II", len(data), raw) + data, *(memoryview(a).cast("B") for a in arrays)):
+                view = memoryview(buf)
+                while view:
+                    view = view[os.write(fd, view) :]
         except (BrokenPipeError, OSError, ValueError) as exc:
             raise _Died(str(exc)) from exc
 
@@ -257,27 +321,72 @@ class Sandbox:
             self._compiled.move_to_end(key)
         return comp
 
-    def _load(self, comp: _Compiled) -> str | None:
-        """Make sure the worker holds `comp`; returns a program-level error or None."""
-        if comp.key in self._loaded:
-            return None
-        hung = self._hung.get((comp.key, "<module>"))
-        if hung:
-            return hung
-        self._send(("load", comp.key, comp.scalar_source, comp.batched_source, comp.mutating))
-        try:
-            header, _ = self._recv(time.monotonic() + self.config.time_limit_s)
-        except _TimedOut:
-            err = f"module-level code timed out after {self.config.time_limit_s:g} s"
-            self._hung[(comp.key, "<module>")] = err
-            self._respawn()
-            return err
-        if "load_error" in header:
-            self._hung[(comp.key, "<module>")] = str(header["load_error"])
-            return str(header["load_error"])
-        self._loaded.add(comp.key)
-        return None
+    # --- inputs
+    def put_inputs(self, ee: np.ndarray, keypoints: np.ndarray, *, key: str | None = None) -> ResidentInputs:
+        """Upload inputs once and keep them in the worker; returns the handle to evaluate them by.
 
+        Args:
+            ee: (B, 3) end-effector positions, or (N, T, 3) for N rollouts of T timesteps.
+            keypoints: (B, K, 3), or (N, T, K, 3).
+            key: A label for the handle (any string; it need not be unique).
+
+        The handle holds read-only copies, so later changes to the caller's arrays do not leak in, and
+        a respawned worker is sent them again on the next call. Inputs over `max_resident_mb` are
+        sent with every call instead. Call `release_inputs` when the rollouts are gone (the worker
+        also drops the least recently used ones when over budget).
+        """
+        ee = np.asarray(ee, dtype=np.float64)
+        keypoints = np.asarray(keypoints, dtype=np.float64)
+        rollouts = timesteps = None
+        if ee.ndim == 3 and keypoints.ndim == 4:
+            if keypoints.shape[:2] != ee.shape[:2]:
+                raise ValueError(f"Shapes of ee {ee.shape} and keypoints {keypoints.shape} disagree on (N, T).")
+            rollouts, timesteps = int(ee.shape[0]), int(ee.shape[1])
+            ee = ee.reshape(-1, ee.shape[-1])
+            keypoints = keypoints.reshape((-1,) + keypoints.shape[2:])
+        _check_shapes(ee, keypoints)
+        ee = np.array(ee, dtype=np.float64, order="C", copy=True)
+        keypoints = np.array(keypoints, dtype=np.float64, order="C", copy=True)
+        ee.flags.writeable = False
+        keypoints.flags.writeable = False
+        n = next(_INPUT_IDS)
+        label = key if key is not None else f"inputs-{n}"
+        handle = ResidentInputs(label, ee, keypoints, rollouts, timesteps, wire_id=f"{n}:{os.getpid()}")
+        with self._lock:
+            if self._residable(handle):
+                try:
+                    self._ensure_ready()
+                    self._put(handle)
+                except (_Died, _TimedOut):
+                    self._respawn()  # the next call sends them inline
+        return handle
+
+    def release_inputs(self, inputs: ResidentInputs) -> None:
+        """Let the worker forget `inputs` (sent with the next request; the handle stays usable)."""
+        with self._lock:
+            if inputs.wire_id in self._resident:
+                self._resident.discard(inputs.wire_id)
+                self._drops.append(inputs.wire_id)
+
+    def _residable(self, inputs: ResidentInputs) -> bool:
+        return inputs.nbytes <= self.config.max_resident_mb << 20
+
+    def _take_drops(self) -> tuple[str, ...]:
+        drops, self._drops = tuple(self._drops), []
+        return drops
+
+    def _put(self, inputs: ResidentInputs) -> None:
+        self._send(
+            ("put", inputs.wire_id, inputs.ee.shape, inputs.keypoints.shape, self._take_drops()),
+            (inputs.ee, inputs.keypoints),
+        )
+        header, _ = self._recv(time.monotonic() + max(self.config.time_limit_s, self.config.start_timeout_s))
+        if header.get("put") == inputs.wire_id and header.get("stored"):
+            self._resident.add(inputs.wire_id)
+        elif "put" not in header and "put_error" not in header:
+            raise _Died("unexpected reply")
+
+    # --- evaluation
     def evaluate(
         self, program: ConstraintProgram, ee: np.ndarray, keypoints: np.ndarray, grasped: np.ndarray
     ) -> EvalResult:
@@ -291,11 +400,52 @@ class Sandbox:
         """
         ee = np.ascontiguousarray(ee, dtype=np.float64)
         keypoints = np.ascontiguousarray(keypoints, dtype=np.float64)
+        _check_shapes(ee, keypoints)
+        return self._evaluate(program, ee, keypoints, grasped, None)
+
+    def evaluate_inputs(self, program: ConstraintProgram, inputs: ResidentInputs, grasped: np.ndarray) -> EvalResult:
+        """`evaluate` on inputs uploaded with `put_inputs`: only the program and a reference travel."""
+        return self._evaluate(program, inputs.ee, inputs.keypoints, grasped, inputs)
+
+    def rescore(
+        self,
+        program: ConstraintProgram,
+        inputs: ResidentInputs,
+        grasped: np.ndarray,
+        *,
+        mask: np.ndarray | None = None,
+        mode: str = "scoped",
+        rollouts: list[int] | None = None,
+        timesteps: int | None = None,
+    ) -> Rescore:
+        """Eq. 2 of every rollout in `inputs` under `program`: one round trip, costs for all at once.
+
+        The costs are those of `pipeline.spatial.rollout_costs` (`spatial_cost` per rollout with the
+        evaluation errors merged in), computed with `spatial_costs` over all rollouts together.
+
+        Args:
+            program: The (edited) program.
+            inputs: From `put_inputs`, N*T rows in rollout-major order.
+            grasped: (K,) bool.
+            mask: (T, C) scope mask; default `scope_mask(program, T, mode)`.
+            mode: "scoped" | "uniform", when `mask` is not given.
+            rollouts: Rollout ids recorded in the costs (default 0..N-1).
+            timesteps: T, when `inputs` was not given as (N, T, ...).
+        """
+        T = timesteps or inputs.timesteps
+        if not T or inputs.rows % T:
+            raise ValueError(f"rescore: cannot split {inputs.rows} rows into rollouts of T = {T} timesteps")
+        n = inputs.rows // T
+        res = self.evaluate_inputs(program, inputs, grasped)
+        if mask is None:
+            mask = _cost.scope_mask(program, T, mode)
+        costs = _cost.spatial_costs(program, res.values.reshape(n, T, -1), mask, rollouts)
+        if res.errors:
+            costs = [dataclasses.replace(c, errors={**c.errors, **res.errors}) for c in costs]
+        return Rescore(res, costs, mask)
+
+    def _evaluate(self, program, ee, keypoints, grasped, inputs: ResidentInputs | None) -> EvalResult:
         grasped = np.asarray(grasped, dtype=bool)
-        if ee.ndim != 2 or ee.shape[1] != 3:
-            raise ValueError(f"Shape of ee should be (B, 3), got {ee.shape}.")
-        if keypoints.ndim != 3 or keypoints.shape[2] != 3 or keypoints.shape[0] != ee.shape[0]:
-            raise ValueError(f"Shape of keypoints should be (B, K, 3) with B = {ee.shape[0]}, got {keypoints.shape}.")
         if grasped.shape != (keypoints.shape[1],):
             raise ValueError(f"Shape of grasped should be (K,) = ({keypoints.shape[1]},), got {grasped.shape}.")
         names = program.names
@@ -322,33 +472,67 @@ class Sandbox:
                     pending.append(n)
             if B == 0:
                 return EvalResult(values, errors, True, names, vec)
+            misses = 0
             while pending:
-                self._ensure_ready()
-                try:
-                    load_error = self._load(comp)
-                except _Died as exc:
-                    load_error = f"the worker process died while loading the program ({exc})"
-                    self._respawn()
+                load_error = self._hung.get((comp.key, "<module>"))
+                if not load_error:
+                    self._ensure_ready()
+                    before = len(pending)
+                    pending, load_error = self._run_batch(comp, pending, ee, keypoints, grasped, inputs, values, col, errors, vec)
+                    misses = misses + 1 if len(pending) == before else 0
+                    if misses > 3 and pending:
+                        load_error = "the worker keeps losing the program or its inputs"
                 if load_error:
                     for n in pending:
                         errors[n] = f"{n}: not evaluated: {load_error}"
                     break
-                pending = self._run_batch(comp, pending, ee, keypoints, grasped, values, col, errors, vec)
         return EvalResult(values, errors, bool(vec) and all(vec.values()), names, vec)
 
-    def _run_batch(self, comp, pending, ee, kps, grasped, values, col, errors, vec) -> list[str]:
-        """One round trip; returns the constraints still to evaluate (after an overrun or a crash)."""
+    def _run_batch(self, comp, pending, ee, kps, grasped, inputs, values, col, errors, vec):
+        """One round trip (the program is loaded in the same one when the worker lacks it).
+
+        Returns (constraints still to evaluate, program-level error or None).
+        """
         done: set[str] = set()
+        load = comp.key not in self._loaded
+        spec = (comp.scalar_source, comp.batched_source, comp.mutating) if load else None
+        if inputs is not None and inputs.wire_id in self._resident:
+            ref, arrays = ("ref", inputs.wire_id), ()
+        elif inputs is not None and self._residable(inputs):
+            ref, arrays = ("put", inputs.wire_id, ee.shape, kps.shape), (ee, kps)
+        else:
+            ref, arrays = ("inline", ee.shape, kps.shape), (ee, kps)
         try:
-            self._send(("eval", comp.key, tuple(pending), ee, kps, grasped))
+            self._send(("run", comp.key, spec, tuple(pending), ref, grasped, self._take_drops()), arrays)
+            if load:
+                try:
+                    header, _ = self._recv(time.monotonic() + self.config.time_limit_s)
+                except _TimedOut:
+                    err = f"module-level code timed out after {self.config.time_limit_s:g} s"
+                    self._hung[(comp.key, "<module>")] = err
+                    self._respawn()
+                    return pending, err
+                if "load_error" in header:
+                    self._hung[(comp.key, "<module>")] = str(header["load_error"])
+                    return pending, str(header["load_error"])
+                if header.get("loaded") != comp.key:
+                    raise _Died("unexpected reply")
+                self._loaded.add(comp.key)
             deadline = time.monotonic() + self.config.time_limit_s
             while True:
                 header, payload = self._recv(deadline)
                 if header.get("done"):
-                    return []
+                    if ref[0] == "put":
+                        self._resident.add(inputs.wire_id)
+                    return [], None
                 if "missing" in header:
                     self._loaded.discard(comp.key)
-                    return [n for n in pending if n not in done]
+                    return [n for n in pending if n not in done], None
+                if "missing_inputs" in header:
+                    self._resident.discard(inputs.wire_id if inputs is not None else "")
+                    return [n for n in pending if n not in done], None
+                if "input_error" in header:
+                    return [n for n in pending if n not in done], f"the worker could not take the inputs ({header['input_error']})"
                 name = header.get("name")
                 if name not in col or name in done:
                     raise _Died("unexpected reply")
@@ -360,19 +544,28 @@ class Sandbox:
                     errors[name] = str(header["error"])
                 vec[name] = bool(header.get("vectorized"))
                 done.add(name)
-        except (_TimedOut, _Died) as exc:
-            rest = [n for n in pending if n not in done]
-            if rest:
-                culprit = rest[0]
-                if isinstance(exc, _TimedOut):
-                    msg = f"{culprit}: timed out after {self.config.time_limit_s:g} s"
-                else:
-                    msg = f"{culprit}: the worker process died ({exc}); memory or CPU limit?"
-                errors[culprit] = msg
-                self._hung[(comp.key, culprit)] = msg
-                rest = rest[1:]
-            self._respawn()
-            return rest
+        except _Died as exc:
+            if load and comp.key not in self._loaded:
+                self._respawn()
+                return pending, f"the worker process died while loading the program ({exc})"
+            return self._overrun(comp, pending, done, errors, exc), None
+        except _TimedOut as exc:
+            return self._overrun(comp, pending, done, errors, exc), None
+
+    def _overrun(self, comp, pending, done, errors, exc) -> list[str]:
+        """The worker overran or died mid-batch: blame the running constraint, respawn, go on."""
+        rest = [n for n in pending if n not in done]
+        if rest:
+            culprit = rest[0]
+            if isinstance(exc, _TimedOut):
+                msg = f"{culprit}: timed out after {self.config.time_limit_s:g} s"
+            else:
+                msg = f"{culprit}: the worker process died ({exc}); memory or CPU limit?"
+            errors[culprit] = msg
+            self._hung[(comp.key, culprit)] = msg
+            rest = rest[1:]
+        self._respawn()
+        return rest
 
     def evaluator(self, program: ConstraintProgram, grasped: np.ndarray) -> "BatchEvaluator":
         """A callable (ee (B,3), keypoints (B,K,3)) -> (B, C) values, nan where a constraint failed."""

@@ -1,9 +1,14 @@
 """The sandbox worker: a separate interpreter that runs constraint programs under resource limits.
 
 Started by `_sandbox.Sandbox` as `python -I -c <boot>` with this folder on sys.path; it imports only
-the standard library, numpy, `_whitelist` and `_runtime`. Requests (from the trusted parent) are
-length-prefixed pickles; replies are length-prefixed JSON headers followed by raw float64 bytes, so
-the parent never unpickles anything this process produced.
+the standard library, numpy, `_whitelist` and `_runtime`. Requests (from the trusted parent) are a
+length-prefixed pickle followed by raw float64 bytes (the input arrays, never pickled); replies are
+length-prefixed JSON headers followed by raw float64 bytes, so the parent never unpickles anything
+this process produced.
+
+Inputs may stay resident between requests (`put`, or `run` with a `put` reference), so that after an
+edit only the new program and a reference travel. Resident arrays are views of immutable `bytes`:
+numpy cannot make them writeable, so no program can change what a later evaluation reads.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import signal
 import struct
 import sys
 import traceback
+from collections import OrderedDict
 
 import numpy as np
 
@@ -38,8 +44,71 @@ def _read_exact(n: int) -> bytes:
 
 
 def _recv():
-    (n,) = struct.unpack(">I", _read_exact(4))
-    return pickle.loads(_read_exact(n))
+    """(message, raw payload bytes)."""
+    n, raw = struct.unpack(">II", _read_exact(8))
+    msg = pickle.loads(_read_exact(n))
+    return msg, (_read_exact(raw) if raw else b"")
+
+
+def _arrays(raw: bytes, ee_shape, kp_shape):
+    """(ee, keypoints) read-only float64 views of `raw` (immutable: they can never become writeable)."""
+    ne = int(np.prod(ee_shape, dtype=np.int64))
+    nk = int(np.prod(kp_shape, dtype=np.int64))
+    if len(raw) != 8 * (ne + nk):
+        raise ValueError("malformed input payload")
+    ee = np.frombuffer(raw, dtype=np.float64, count=ne).reshape(ee_shape)
+    kps = np.frombuffer(raw, dtype=np.float64, count=nk, offset=8 * ne).reshape(kp_shape)
+    return ee, kps
+
+
+class _Resident:
+    """Inputs kept between requests, least recently used first out, within a byte budget."""
+
+    def __init__(self, budget: int):
+        self.budget = budget
+        self.used = 0
+        self.items: OrderedDict[str, tuple] = OrderedDict()
+
+    def get(self, key):
+        hit = self.items.get(key)
+        if hit is not None:
+            self.items.move_to_end(key)
+            return hit[0], hit[1]
+        return None
+
+    def put(self, key, ee, kps, nbytes: int) -> bool:
+        self.drop(key)
+        if nbytes > self.budget:
+            return False
+        while self.items and self.used + nbytes > self.budget:
+            _, (_, _, n) = self.items.popitem(last=False)
+            self.used -= n
+        self.items[key] = (ee, kps, nbytes)
+        self.used += nbytes
+        return True
+
+    def drop(self, key) -> None:
+        hit = self.items.pop(key, None)
+        if hit is not None:
+            self.used -= hit[2]
+
+
+# Compiled code of program chunks and batched functions by exact text: code objects are immutable
+# and each program execs them into its own fresh namespace, so an edit compiles only what changed.
+_CODE: OrderedDict = OrderedDict()
+
+
+def _code(text: str, filename: str, first_line: int = 1, flags: int = 0):
+    key = (filename, first_line, flags, text)
+    code = _CODE.get(key)
+    if code is None:
+        code = compile("\n" * (first_line - 1) + text, filename, "exec", flags=flags, dont_inherit=True)
+        _CODE[key] = code
+        while len(_CODE) > 1024:
+            _CODE.popitem(last=False)
+    else:
+        _CODE.move_to_end(key)
+    return code
 
 
 def _send(header: dict, payload: bytes = b"") -> None:
@@ -129,7 +198,13 @@ class _Program:
         self.cfg = cfg
         self.scalar = R.scalar_globals(R.make_grasp_helper(grasped_ref))
         # Annotations stay strings (never evaluated); the parent validated every other statement.
-        exec(compile(scalar_source, "<program>", "exec", flags=_ANNOTATIONS, dont_inherit=True), self.scalar)
+        # The program comes as its whole text or as (first line, text) chunks of top-level statements.
+        if isinstance(scalar_source, str):
+            exec(compile(scalar_source, "<program>", "exec", flags=_ANNOTATIONS, dont_inherit=True), self.scalar)
+        else:
+            codes = [_code(text, "<program>", int(first), _ANNOTATIONS) for first, text in scalar_source]
+            for code in codes:
+                exec(code, self.scalar)
         self.batched = None
         self.vector_ok: dict[str, bool] = {}
         self.verified: set[str] = set()
@@ -138,7 +213,10 @@ class _Program:
             for k, v in self.scalar.items():
                 if k not in g and not callable(v):
                     g[k] = v
-            exec(compile(batched_source, "<batched>", "exec", dont_inherit=True), g)
+            parts = [batched_source] if isinstance(batched_source, str) else list(batched_source)
+            codes = [_code(text, "<batched>") for text in parts]
+            for code in codes:
+                exec(code, g)
             self.batched = g
         except Exception:  # noqa: BLE001 - a batched form that does not compile just means "loop"
             self.batched = None
@@ -190,15 +268,16 @@ class _Program:
                 if vals is None:
                     self.vector_ok[name] = False
                 elif name not in self.verified:
-                    k = min(self.cfg["verify_rows"], B)
-                    rows = np.unique(np.linspace(0, B - 1, k).round().astype(int))
+                    rows = _verify_rows(B, self.cfg["verify_rows"])
                     ref, ref_errs = self._scalar_rows(name, ee, kps, rows)
-                    got = vals[rows]
                     bad_rows = {r for r, _ in ref_errs}
-                    finite = np.array([r not in bad_rows for r in rows])
-                    agree = np.allclose(got[finite], ref[finite], rtol=1e-9, atol=1e-12) and np.all(
-                        ~np.isfinite(got[~finite])
-                    )
+                    agree = True
+                    for r, want in zip(rows, ref.tolist()):
+                        got = float(vals[r])
+                        if r in bad_rows:  # the scalar form failed there: the batched one must not produce a value
+                            agree = agree and not math.isfinite(got)
+                        else:  # np.isclose(got, want, rtol=1e-9, atol=1e-12)
+                            agree = agree and abs(got - want) <= 1e-12 + 1e-9 * abs(want)
                     if agree:
                         self.verified.add(name)
                     else:
@@ -213,12 +292,75 @@ class _Program:
             return out, errs, False
 
 
+_ROWS: dict[tuple[int, int], list[int]] = {}
+
+
+def _verify_rows(batch: int, k: int) -> list[int]:
+    """`k` rows spread evenly over the batch (first and last included), without repeats."""
+    key = (batch, k)
+    rows = _ROWS.get(key)
+    if rows is None:
+        k = max(1, min(k, batch))
+        rows = sorted({round(i * (batch - 1) / (k - 1)) if k > 1 else 0 for i in range(k)})
+        if len(_ROWS) > 256:
+            _ROWS.clear()
+        _ROWS[key] = rows
+    return rows
+
+
 def _summary(name: str, errs: list[tuple[int, str]], batch: int) -> str | None:
     if not errs:
         return None
     row, msg = errs[0]
     extra = f" (in {len(errs)} of {batch} rows; first at row {row})" if batch > 1 else ""
     return f"{name}: {msg}{extra}"
+
+
+def _load(programs: dict, key: str, spec, grasped_ref: list, cfg: dict) -> bool:
+    """Compile and run a program's module level; replies `loaded` or `load_error`."""
+    scalar_source, batched_source, mutating = spec
+    try:
+        _cpu_backstop(cfg["time_limit_s"])
+        with np.errstate(all="ignore"):
+            programs[key] = _Program(scalar_source, batched_source, mutating, grasped_ref, cfg)
+        while len(programs) > cfg["max_programs"]:
+            programs.pop(next(iter(programs)))
+        _send({"loaded": key})
+        return True
+    except MemoryError:
+        _send({"load_error": f"module-level code ran out of memory (limit {cfg['memory_mb']} MB)"})
+    except RecursionError:
+        _send({"load_error": "module-level code: recursion too deep"})
+    except Exception as exc:  # noqa: BLE001
+        line = _line_of(exc)
+        _send({"load_error": f"module-level code failed: {type(exc).__name__}: {exc}"
+               + (f" (line {line})" if line else "")})
+    return False
+
+
+def _evaluate(prog: _Program, names, ee, kps, grasped, grasped_ref: list, cfg: dict) -> None:
+    """One reply per constraint (values as raw float64), then `done`."""
+    grasped_ref[0] = grasped
+    if ee.flags.writeable:  # shared by every constraint that cannot write (see `mutating`)
+        ee.flags.writeable = False
+    if kps.flags.writeable:
+        kps.flags.writeable = False
+    _cpu_backstop(cfg["time_limit_s"])
+    B = ee.shape[0]
+    for j, name in enumerate(names):
+        try:
+            vals, errs, vec = prog.evaluate(name, ee, kps)
+        except MemoryError:
+            vals, errs, vec = np.full(B, np.nan), [(0, f"ran out of memory (limit {cfg['memory_mb']} MB)")], False
+        except RecursionError:
+            vals, errs, vec = np.full(B, np.nan), [(0, "recursion too deep")], False
+        except Exception as exc:  # noqa: BLE001 - never let one constraint take the worker down
+            vals, errs, vec = np.full(B, np.nan), [(0, f"{type(exc).__name__}: {exc}")], False
+        _send(
+            {"j": j, "name": name, "error": _summary(name, errs, B), "vectorized": vec},
+            np.ascontiguousarray(vals, dtype="<f8").tobytes(),
+        )
+    _send({"done": True})
 
 
 def main(cfg: dict) -> None:
@@ -228,59 +370,57 @@ def main(cfg: dict) -> None:
     _warm_up()
     _set_limits(cfg)
     programs: dict[str, _Program] = {}
+    resident = _Resident(int(cfg.get("max_resident_mb", 64)) << 20)
     grasped_ref: list = [np.zeros(0, bool)]
     _send({"ready": True, "pid": os.getpid()})
     while True:
         try:
-            msg = _recv()
+            msg, raw = _recv()
         except EOFError:
             return
         op = msg[0]
         if op == "exit":
             return
-        if op == "load":
-            _, key, scalar_source, batched_source, mutating = msg
+        if op == "put":  # ("put", key, ee_shape, kp_shape, drops) + raw
+            _, key, ee_shape, kp_shape, drops = msg
+            for d in drops:
+                resident.drop(d)
             try:
-                _cpu_backstop(cfg["time_limit_s"])
-                with np.errstate(all="ignore"):
-                    programs[key] = _Program(scalar_source, batched_source, mutating, grasped_ref, cfg)
-                while len(programs) > cfg["max_programs"]:
-                    programs.pop(next(iter(programs)))
-                _send({"loaded": key})
-            except MemoryError:
-                _send({"load_error": f"module-level code ran out of memory (limit {cfg['memory_mb']} MB)"})
-            except RecursionError:
-                _send({"load_error": "module-level code: recursion too deep"})
-            except Exception as exc:  # noqa: BLE001
-                line = _line_of(exc)
-                _send({"load_error": f"module-level code failed: {type(exc).__name__}: {exc}"
-                       + (f" (line {line})" if line else "")})
+                ee, kps = _arrays(raw, ee_shape, kp_shape)
+                stored = resident.put(key, ee, kps, len(raw))
+                _send({"put": key, "stored": stored})
+            except (MemoryError, ValueError) as exc:
+                _send({"put_error": f"{type(exc).__name__}: {exc}"})
+            del raw
             continue
-        if op == "eval":
-            _, key, names, ee, kps, grasped = msg
+        if op == "run":  # ("run", key, load spec | None, names, inputs, grasped, drops) + raw
+            _, key, spec, names, inputs, grasped, drops = msg
+            for d in drops:
+                resident.drop(d)
+            if spec is not None and not _load(programs, key, spec, grasped_ref, cfg):
+                continue
             prog = programs.get(key)
             if prog is None:
                 _send({"missing": key})
                 continue
-            grasped_ref[0] = grasped
-            ee.flags.writeable = False  # shared by every constraint that cannot write (see `mutating`)
-            kps.flags.writeable = False
-            _cpu_backstop(cfg["time_limit_s"])
-            B = ee.shape[0]
-            for j, name in enumerate(names):
+            kind = inputs[0]
+            if kind == "ref":
+                got = resident.get(inputs[1])
+                if got is None:
+                    _send({"missing_inputs": inputs[1]})
+                    continue
+                ee, kps = got
+            else:
                 try:
-                    vals, errs, vec = prog.evaluate(name, ee, kps)
-                except MemoryError:
-                    vals, errs, vec = np.full(B, np.nan), [(0, f"ran out of memory (limit {cfg['memory_mb']} MB)")], False
-                except RecursionError:
-                    vals, errs, vec = np.full(B, np.nan), [(0, "recursion too deep")], False
-                except Exception as exc:  # noqa: BLE001 - never let one constraint take the worker down
-                    vals, errs, vec = np.full(B, np.nan), [(0, f"{type(exc).__name__}: {exc}")], False
-                _send(
-                    {"j": j, "name": name, "error": _summary(name, errs, B), "vectorized": vec},
-                    np.ascontiguousarray(vals, dtype="<f8").tobytes(),
-                )
-            _send({"done": True})
+                    ee, kps = _arrays(raw, inputs[-2], inputs[-1])
+                    if kind == "put":  # keep them for the next request
+                        resident.put(inputs[1], ee, kps, len(raw))
+                except (MemoryError, ValueError) as exc:
+                    _send({"input_error": f"{type(exc).__name__}: {exc}"})
+                    continue
+            del raw
+            _evaluate(prog, names, ee, kps, grasped, grasped_ref, cfg)
+            del ee, kps
             continue
         _send({"unknown": str(op)})
 

@@ -193,7 +193,7 @@ class Renderer:
                 parts.append((V, self.box_F, GRIPPER_ID, self.n_obj_parts + k))
         return parts, frames
 
-    def _hull_mask(self, pts_list: list[np.ndarray]) -> np.ndarray | None:
+    def _hull_mask(self, pts_list: list[np.ndarray], grow: int = 1) -> np.ndarray | None:
         """(H, W) uint8 mask of the union of the image convex hulls of each world point set."""
         out = np.zeros((self.H, self.W), dtype=np.uint8)
         for P in pts_list:
@@ -204,7 +204,7 @@ class Renderer:
                            self.K[1, 1] * pc[:, 1] / pc[:, 2] + self.K[1, 2]], 1)
             hull = cv2.convexHull(np.round(uv * 16.0).astype(np.int32))
             cv2.fillConvexPoly(out, hull, 1, lineType=cv2.LINE_8, shift=4)
-        return cv2.dilate(out, _KERNEL)
+        return cv2.dilate(out, _KERNEL, iterations=grow)
 
     def render(self, st: FrameState, depth_only: bool = False, layer: "Layer | None" = None) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
         """(rgb (H,W,3) uint8 or None, depth (H,W) float32 metres (0 = nothing), mask (H,W) int32).
@@ -225,7 +225,8 @@ class Renderer:
             depth, mask = layer.depth.copy(), layer.mask.copy()
             rgb = None if depth_only else layer.rgb.copy()
             moving = [np.concatenate([P, _shadow_points(P)]) for P, _, i, _ in parts if i not in layer.static_ids]
-            cover = self._hull_mask(moving) if moving else np.zeros((H, W), dtype=np.uint8)
+            # Grown by a further 2 px so that it contains every rasterised shadow and hull edge.
+            cover = self._hull_mask(moving, grow=3) if moving else np.zeros((H, W), dtype=np.uint8)
             idx = np.arange(H * W) if cover is None else np.flatnonzero(cover)
             depth[idx] = self.table_depth[idx]
             mask[idx] = 0
@@ -238,6 +239,9 @@ class Renderer:
             F = np.concatenate([F + o for (_, F, _, _), o in zip(parts, offsets)]).astype(np.uint32)
             tri_inst = np.concatenate([np.full(len(F), i, dtype=np.int32) for _, F, i, _ in parts])
             tri_col = np.concatenate([np.full(len(F), c) for _, F, _, c in parts])
+            # A gripper high above the table (out of view) casts no shadow into the view.
+            casts = [i != GRIPPER_ID or P[:, 2].min() < GRIPPER_SHADOW_BELOW for P, _, i, _ in parts]
+            tri_casts = np.concatenate([np.full(len(F), c) for (_, F, _, _), c in zip(parts, casts)])
             scene = o3d.t.geometry.RaycastingScene()
             scene.add_triangles(o3c.Tensor(V), o3c.Tensor(F))
             ans = scene.cast_rays(o3c.Tensor(self.rays[idx]))
@@ -248,9 +252,7 @@ class Renderer:
             depth[hi] = t[hit]
             mask[hi] = tri_inst[pid]
             if not depth_only:
-                # A gripper high above the table (out of view) casts no shadow into the view.
-                shadow = self._hull_mask([_shadow_points(P) for P, _, i, _ in parts
-                                          if i != GRIPPER_ID or P[:, 2].min() < GRIPPER_SHADOW_BELOW])
+                shadow = self._hull_mask([_shadow_points(P) for (P, _, _, _), c in zip(parts, casts) if c])
                 if shadow is not None:
                     if layer is None:
                         sh = shadow.reshape(-1).astype(bool)
@@ -261,7 +263,7 @@ class Renderer:
                     rgb[sh] = self.table_shadow_u8[sh]
                 if len(hi):
                     col = self._shade(scene, hi, t[hit], ans["primitive_normals"].numpy()[hit], tri_inst[pid],
-                                      tri_col[pid], frames)
+                                      tri_col[pid], frames, tri_casts)
                     rgb[hi] = np.clip(np.round(col * 255.0), 0, 255).astype(np.uint8)
         depth = depth.reshape(H, W)
         mask = mask.reshape(H, W)
@@ -282,14 +284,16 @@ class Renderer:
         return Layer(rgb=rgb.reshape(-1, 3).copy(), depth=depth.reshape(-1).copy(), mask=mask.reshape(-1).copy(),
                      static_ids=ids)
 
-    def _shade(self, scene, hi, t, normals, pinst, pcol, frames) -> np.ndarray:
+    def _shade(self, scene, hi, t, normals, pinst, pcol, frames, tri_casts) -> np.ndarray:
         d = self.dirs[hi]
         P = self.origin + t[:, None] * d
         nh = normals.astype(np.float64)
         flip = np.einsum("ij,ij->i", nh, d) > 0
         nh[flip] *= -1.0
         srays = np.concatenate([P + nh * 2e-4, np.broadcast_to(LIGHT_DIR, P.shape)], 1).astype(np.float32)
-        shadowed = np.isfinite(scene.cast_rays(o3c.Tensor(srays))["t_hit"].numpy())
+        sh = scene.cast_rays(o3c.Tensor(srays))
+        shadowed = np.isfinite(sh["t_hit"].numpy())
+        shadowed[shadowed] = tri_casts[sh["primitive_ids"].numpy()[shadowed].astype(np.int64)]
         base = self.part_color[pcol]
         mat = self.part_mat[pcol]
         # Texture from the hit point in the object's own frame, so that it moves with the object.

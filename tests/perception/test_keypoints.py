@@ -37,10 +37,15 @@ def test_proposal_numbers_left_to_right_and_back_projects():
 
 def test_extrema_are_the_mask_extremes():
     obs = S.tabletop_observation()
-    kp = propose_keypoints(obs, KeypointConfig(interior_per_mask=0))
+    kp = propose_keypoints(obs, KeypointConfig(interior_per_mask=0, extremum_inset_px=0))
     uv = kp.uv[kp.instance_ids == 3]
     assert uv[:, 1].min() == 80 and uv[:, 1].max() == 129
     assert uv[:, 0].min() == 60 and uv[:, 0].max() == 119
+    # By default they sit just inside the silhouette, by the inset.
+    kp = propose_keypoints(obs, KeypointConfig(interior_per_mask=0))
+    uv = kp.uv[kp.instance_ids == 3]
+    assert uv[:, 1].min() == 82 and uv[:, 1].max() == 127
+    assert uv[:, 0].min() == 62 and uv[:, 0].max() == 117
 
 
 def test_small_masks_skipped_and_max_keypoints_respected():

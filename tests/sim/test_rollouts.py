@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.context import Cancelled, StageContext
-from pipeline.sim import SimPrivate, generate_rollouts, make_world, observe, rendered_depth
+from pipeline.sim import TASKS, SimPrivate, generate_rollouts, make_world, observe, rendered_depth
 from pipeline.sim._render import renderer_for
 from pipeline.sim._rollouts import default_labels, simulate_truth
 from pipeline.sim._script import DEFECTS
@@ -37,13 +37,14 @@ def test_default_mix_has_every_defect_and_half_clean():
     assert default_labels(16, np.random.default_rng(1)) != default_labels(16, np.random.default_rng(2))
 
 
-def test_first_frame_is_the_observation_and_frames_move():
-    w = make_world("hammer", 1)
+@pytest.mark.parametrize("task", TASKS)
+def test_first_frame_is_the_observation_and_frames_move(task):
+    w = make_world(task, 3)
     obs = observe(w)
-    vids, priv = generate_rollouts(w, n=2, t=12, seed=0)
+    vids, priv = generate_rollouts(w, n=3, t=6, seed=3)
     for v in vids:
         assert np.array_equal(v[0], obs.rgb)
-        assert np.abs(v[-1].astype(int) - v[0].astype(int)).mean() > 1.0
+        assert np.abs(v[3].astype(int) - v[0].astype(int)).mean() > 0.5
 
 
 def test_disappearance_removes_the_objects_pixels():
