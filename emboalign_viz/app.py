@@ -19,6 +19,8 @@ import viser
 from emboalign_viz.app_state import AppState
 from emboalign_viz.panels import ClientScene, RolloutsPanel, SharedScene, StageBar, TimeControls
 from emboalign_viz.panels.annotate import AnnotatePanel, open_in_app
+from emboalign_viz.panels.constraints import ConstraintsPanel
+from emboalign_viz.panels.optimizer import OptimizerPanel
 from emboalign_viz.panels.keypoints import KeypointsPanel
 
 PLAYBACK_TICK_S = 1.0 / 30.0
@@ -73,6 +75,10 @@ class ClientView:
         with self.side_panel.add_tab("Annotate", viser.Icon.TAG):
             self.annotate = AnnotatePanel(gui, self.state, client_id, self.notify,
                                           open_session=lambda path: open_in_app(self.app, path))
+        with self.side_panel.add_tab("Constraints", viser.Icon.MATH_FUNCTION):
+            self.constraints = ConstraintsPanel(gui, self.state, client_id, self.notify)
+        with self.side_panel.add_tab("Optimizer", viser.Icon.CHART_LINE):
+            self.optimizer = OptimizerPanel(gui, target.scene, self.state, client_id, prefix=f"/client{client_id}")
         self.side_panel.dock_left()
         self.side_panel.set_width(480)
         self.scene = ClientScene(target.scene, self.state, client_id, prefix=f"/client{client_id}")
@@ -91,6 +97,8 @@ class ClientView:
             self.update_all()
         elif kind == "annotations":
             self.annotate.update()
+        elif kind == "program" and self.state.edit_results:
+            self.constraints.edit_applied(self.state.edit_results[-1])
 
     def update_all(self) -> None:
         with self._lock:
@@ -103,6 +111,8 @@ class ClientView:
             self.rollouts.update()
             self.keypoints.update()
             self.annotate.update()
+            self.constraints.update()
+            self.optimizer.update()
             self.scene.update()
 
     # ---- user actions -------------------------------------------------------------------------
@@ -113,6 +123,7 @@ class ClientView:
             self.state.client(self.client_id).rollout = int(i)
             self.rollouts.redraw_selection()
             self.annotate.follow_view()
+            self.constraints.redraw_selection()
             self.scene.update()
 
     def step_rollout(self, d: int) -> None:
@@ -167,7 +178,8 @@ class ClientView:
 
     def remove(self) -> None:
         self._unsubscribe()
-        for p in (self.time, self.stages, self.rollouts, self.keypoints, self.annotate, self.scene):
+        for p in (self.time, self.stages, self.rollouts, self.keypoints, self.annotate, self.constraints,
+                  self.optimizer, self.scene):
             p.remove()
         self.session_folder.remove()
         self.side_panel.remove()

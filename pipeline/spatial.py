@@ -84,21 +84,23 @@ def complete_tracks(
             for k in group[~valid[t, group]]:
                 if not np.isfinite(last_xyz[k]).all():
                     continue
+                if seen.size >= 3:
+                    T_fit, _ = kabsch(ref[seen], xyz[t, seen])
+                    xyz[t, k] = T_fit[:3, :3] @ ref[k] + T_fit[:3, 3]
+                    fill[t, k] = OCCLUDED
+                    continue
+                if seen.size >= 1:
+                    xyz[t, k] = ref[k] + (xyz[t, seen] - ref[seen]).mean(axis=0)
+                    fill[t, k] = OCCLUDED
+                    continue
+                # Nothing of its object is seen: has it been covered, or is it gone?
                 p_cam = T_cam_world[:3, :3] @ last_xyz[k] + T_cam_world[:3, 3]
                 z_seen = _depth_at(depth_frames[t], last_uv[k])
                 if z_seen > 0 and z_seen > p_cam[2] + see_through_margin:
                     u, v = last_uv[k]
                     ray = np.linalg.solve(K_cam, np.array([u, v, 1.0]))
-                    p = camera.T_world_cam[:3, :3] @ (ray * z_seen) + camera.T_world_cam[:3, 3]
-                    xyz[t, k] = p
+                    xyz[t, k] = camera.T_world_cam[:3, :3] @ (ray * z_seen) + camera.T_world_cam[:3, 3]
                     fill[t, k] = VANISHED
-                elif seen.size >= 3:
-                    T_fit, _ = kabsch(ref[seen], xyz[t, seen])
-                    xyz[t, k] = T_fit[:3, :3] @ ref[k] + T_fit[:3, 3]
-                    fill[t, k] = OCCLUDED
-                elif seen.size >= 1:
-                    xyz[t, k] = ref[k] + (xyz[t, seen] - ref[seen]).mean(axis=0)
-                    fill[t, k] = OCCLUDED
                 else:
                     xyz[t, k] = last_xyz[k]
                     fill[t, k] = HELD

@@ -6,7 +6,7 @@ frame 0, with a forward-backward check and an appearance check. It sees only the
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import cv2
@@ -38,16 +38,20 @@ class LKConfig:
     epsilon: float = 0.01
     min_eig_threshold: float = 1e-4
     border_px: float = 0.0  # a point closer than this to the image border is lost
+    reacquire_px: float = 3.0  # a re-acquired point must land this close to its neighbours' prediction
+    fine_win: int = 9  # second try for points the coarse step lost: this window ...
+    fine_levels: int | None = 1  # ... and this many pyramid levels (None: no second try)
 
 
 def lk_step(
-    prev: np.ndarray, nxt: np.ndarray, pts: np.ndarray, config: LKConfig
+    prev: np.ndarray, nxt: np.ndarray, pts: np.ndarray, config: LKConfig, init: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One forward-backward LK step between two grey images.
 
     Args:
         prev, nxt: (H, W) uint8 grey images.
         pts: (P, 2) float positions in `prev`.
+        init: optional (P, 2) initial guesses of the positions in `nxt`.
 
     Returns:
         new positions (P, 2) float64, ok (P,) bool (all checks passed), fb error (P,) float64 px.
@@ -64,8 +68,14 @@ def lk_step(
         minEigThreshold=config.min_eig_threshold,
     )
     p0 = np.ascontiguousarray(pts, dtype=np.float32).reshape(-1, 1, 2)
-    p1, st1, err1 = cv2.calcOpticalFlowPyrLK(prev, nxt, p0, None, **lk)
-    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(nxt, prev, p1, None, **lk)
+    if init is None:
+        p1, st1, err1 = cv2.calcOpticalFlowPyrLK(prev, nxt, p0, None, **lk)
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(nxt, prev, p1, None, **lk)
+    else:
+        guess = np.ascontiguousarray(init, dtype=np.float32).reshape(-1, 1, 2)
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        p1, st1, err1 = cv2.calcOpticalFlowPyrLK(prev, nxt, p0, guess.copy(), flags=flags, **lk)
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(nxt, prev, p1, p0.copy(), flags=flags, **lk)
     p1 = p1.reshape(-1, 2).astype(np.float64)
     fb = np.linalg.norm(p0b.reshape(-1, 2).astype(np.float64) - pts, axis=1)
     b = config.border_px
@@ -78,6 +88,15 @@ def lk_step(
         & (err1.reshape(-1) <= config.max_patch_error)
         & inside
     )
+    if config.fine_levels is not None and not ok.all() and config.levels != config.fine_levels:
+        # Coarse pyramid levels see a large moving occluder (a gripper entering the window) and
+        # follow it; a small, shallow window decides for the points the coarse step lost.
+        fine = replace(config, win=config.fine_win, levels=config.fine_levels, fine_levels=None)
+        bad = np.flatnonzero(~ok)
+        p1b, okb, fbb = lk_step(prev, nxt, pts[bad], fine, None if init is None else init[bad])
+        p1[bad[okb]] = p1b[okb]
+        fb[bad[okb]] = fbb[okb]
+        ok[bad[okb]] = True
     return p1, ok, fb
 
 
@@ -86,9 +105,12 @@ class LucasKanadeTracker:
 
     Tracks frame to frame. A point is visible while LK converges both ways, the forward-backward
     error is within `fb_threshold_px`, the patch error is within `max_patch_error` and the point is
-    inside the image. Once lost a point stays lost (no re-detection): its `uv` keeps the last
-    tracked position, `visible` is False and `fb_error` is nan from the frame after the loss on
-    (the frame of the loss records the error that was measured).
+    inside the image. A lost point is re-acquired when it can be: every later frame it is tracked
+    again from the last frame it was seen in, starting from where its nearest visible neighbours
+    (in the first frame) say it went, and it is visible again if that long-range step passes the
+    same checks. While lost, its `uv` is that prediction, `visible` is False and `fb_error` is nan
+    (the frame of the loss records the error that was measured). A point whose surface is gone (an
+    object vanishing from a generated video) fails the appearance check and stays lost.
     """
 
     name = "embedded:opencv-lk"
@@ -123,17 +145,47 @@ class LucasKanadeTracker:
             np.isfinite(q).all(axis=1) & (q[:, 0] >= b) & (q[:, 0] <= W - 1 - b) & (q[:, 1] >= b) & (q[:, 1] <= H - 1 - b)
         )
         fb_error[0] = 0.0
-        gray_prev = cv2.cvtColor(np.ascontiguousarray(frames[0]), cv2.COLOR_RGB2GRAY)
+        grays = [cv2.cvtColor(np.ascontiguousarray(frames[0]), cv2.COLOR_RGB2GRAY)]
+        last_seen = np.zeros(Kn, dtype=int)  # the last frame each point was visible in
+        d0 = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
+        np.fill_diagonal(d0, np.inf)
         for t in range(1, T):
             ctx.check()
             gray = cv2.cvtColor(np.ascontiguousarray(frames[t]), cv2.COLOR_RGB2GRAY)
+            grays.append(gray)
             uv[t] = uv[t - 1]
             active = np.flatnonzero(visible[t - 1])
             if active.size:
-                p1, ok, fb = lk_step(gray_prev, gray, uv[t - 1, active], self.config)
+                p1, ok, fb = lk_step(grays[t - 1], gray, uv[t - 1, active], self.config)
                 uv[t, active] = np.where(ok[:, None], p1, uv[t - 1, active])
                 visible[t, active] = ok
                 fb_error[t, active] = fb
-            gray_prev = gray
+            lost = np.flatnonzero(~visible[t] & ~np.isin(np.arange(Kn), active[visible[t, active]]))
+            lost = lost[visible[last_seen[lost], lost]]
+            if lost.size:
+                self._reacquire(t, lost, grays, uv, visible, fb_error, last_seen, d0)
+            last_seen[visible[t]] = t
             ctx.progress(t / (T - 1), f"tracking rollout {rollout.index}: frame {t + 1}/{T}")
         return Track2D(rollout=rollout.index, uv=uv, visible=visible, fb_error=fb_error, backend=self.name)
+
+    def _reacquire(self, t, lost, grays, uv, visible, fb_error, last_seen, d0) -> None:
+        """Track lost points from the frame they were last seen in straight to frame t."""
+        for a in np.unique(last_seen[lost]):
+            idx = lost[last_seen[lost] == a]
+            pred = uv[a, idx].copy()
+            guided = np.zeros(idx.size, dtype=bool)
+            for j, k in enumerate(idx):
+                both = np.flatnonzero(visible[a] & visible[t])
+                both = both[np.argsort(d0[k, both])][:3]
+                both = both[d0[k, both] < 60.0]
+                if both.size:
+                    pred[j] += np.median(uv[t, both] - uv[a, both], axis=0)
+                    guided[j] = True
+            p1, ok, fb = lk_step(grays[a], grays[t], uv[a, idx], self.config, init=pred)
+            # A long-range match must agree with where the neighbours say the point went; with no
+            # neighbour to ask, it must be an exact forward-backward match instead.
+            near = np.linalg.norm(p1 - pred, axis=1) <= self.config.reacquire_px
+            ok &= np.where(guided, near, fb <= 0.25 * self.config.fb_threshold_px)
+            uv[t, idx] = np.where(ok[:, None], p1, pred)
+            visible[t, idx] = ok
+            fb_error[t, idx] = np.where(ok, fb, np.nan)

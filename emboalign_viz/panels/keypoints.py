@@ -215,6 +215,7 @@ class KeypointsPanel:
     def update(self) -> None:
         """Redraw from the store (a stage ran, or an edit made a new version)."""
         kp = self.state.output("keypoints")
+        changed = kp is not self._kp
         self._kp = kp
         self.versions.content = self._versions_markdown()
         has = kp is not None
@@ -243,6 +244,9 @@ class KeypointsPanel:
             self._updating = False
         if self._selected is not None and self._selected >= kp.count:
             self._selected = None
+        if not changed:  # another stage ran: keep what this browser typed in u, v
+            self._redraw_image()
+            return
         self.select(self._selected)
         if self._selected is None:
             self._updating = True

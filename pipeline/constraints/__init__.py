@@ -9,13 +9,15 @@ from ._check import CheckReport, CheckRow, check_program
 from ._cost import scope_mask, spatial_cost, spatial_costs, stage_windows
 from ._parse import parse_program
 from ._rekep import export_rekep, import_rekep
-from ._sandbox import BatchEvaluator, EvalResult, Sandbox, SandboxConfig
+from ._sandbox import BatchEvaluator, EvalResult, Rescore, ResidentInputs, Sandbox, SandboxConfig
 
 __all__ = [
     "BatchEvaluator",
     "CheckReport",
     "CheckRow",
     "EvalResult",
+    "Rescore",
+    "ResidentInputs",
     "Sandbox",
     "SandboxConfig",
     "bench_rescore",

@@ -98,18 +98,24 @@ def spatial_costs(
     n, T, C = values.shape
     rollouts = list(range(n)) if rollouts is None else list(rollouts)
     failed = np.isnan(values)
-    scoped = np.where(mask[None] & ~failed, values, -np.inf)  # (N, T, C)
+    any_failed = bool(failed.any())
+    if any_failed:
+        scoped = np.where(mask[None] & ~failed, values, -np.inf)  # (N, T, C)
+        failed_any = failed.any(axis=1).tolist()
+        failed_in = (failed & mask[None]).any(axis=1)
+        failed_in_any = failed_in.any(axis=1).tolist()
+        failed_in = failed_in.tolist()
+        failed_row = failed.any(axis=(1, 2)).tolist()
+    else:  # the common case, with fewer passes over the values
+        scoped = np.where(mask[None], values, -np.inf)
+        failed_row = [False] * n
     hinge = np.maximum(scoped, 0.0)
     cost = np.sum(hinge * hinge, axis=1).tolist()  # (N, C)
-    failed_any = failed.any(axis=1).tolist()
-    failed_in = (failed & mask[None]).any(axis=1)
-    failed_in_any = failed_in.any(axis=1).tolist()
-    failed_in = failed_in.tolist()
     positive = scoped > 0
     vmax = scoped.max(axis=1).tolist() if T else np.full((n, C), -np.inf).tolist()
     # Timesteps in scope with a positive value, of every (rollout, constraint), from one nonzero().
     ii, cc, tt = np.nonzero(positive.transpose(0, 2, 1))
-    where: dict[tuple[int, int], tuple[int, ...]] = {}
+    where: list[list[tuple[int, tuple[int, ...]]]] = [[] for _ in range(n)]  # per rollout: (c, ts), c ascending
     if ii.size:
         flat = ii * C + cc
         cut = np.flatnonzero(flat[1:] != flat[:-1]) + 1
@@ -117,13 +123,27 @@ def spatial_costs(
         ends = heads[1:] + [int(flat.size)]
         flat_l, tt_l = flat.tolist(), tt.tolist()
         for a, b in zip(heads, ends):
-            where[divmod(flat_l[a], C)] = tuple(tt_l[a:b])
+            i, c = divmod(flat_l[a], C)
+            where[i].append((c, tuple(tt_l[a:b])))
     out = []
     for i in range(n):
-        per: dict[str, float] = {}
-        violations: list[Violation] = []
+        ci, vi = cost[i], vmax[i]
+        if not failed_row[i]:  # the common case: every value present
+            per = dict(zip(names, ci))
+            violations = [Violation(names[c], ts, vi[c], ci[c]) for c, ts in where[i]]
+            total = math.fsum(ci)
+            out.append(
+                RolloutCost(
+                    rollout=rollouts[i], total=total, per_constraint=per, values=values[i].copy(),
+                    violations=tuple(violations), errors={},
+                )
+            )
+            continue
+        per = {}
+        violations = []
         errs: dict[str, str] = {}
-        fa, fi, ci, vi = failed_any[i], failed_in[i], cost[i], vmax[i]
+        fa, fi = failed_any[i], failed_in[i]
+        ts_of = dict(where[i])
         for c, name in enumerate(names):
             if fa[c]:
                 why = (errors or {}).get(name) or f"{name}: no value (NaN)"
@@ -135,7 +155,7 @@ def spatial_costs(
                     continue
                 errs[name] = f"{why} at t = {_ts(np.flatnonzero(failed[i, :, c]))} (outside its scope; not counted)"
             per[name] = ci[c]
-            ts = where.get((i, c))
+            ts = ts_of.get(c)
             if ts is not None:
                 violations.append(Violation(name, ts, vi[c], ci[c]))
         total = math.fsum(per.values()) if not failed_in_any[i] else math.inf

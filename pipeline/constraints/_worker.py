@@ -21,6 +21,7 @@ import signal
 import struct
 import sys
 import traceback
+import types
 from collections import OrderedDict
 
 import numpy as np
@@ -258,15 +259,60 @@ class _Program:
             return None
         return R.batched_result(res, ee.shape[0])
 
-    def evaluate(self, name, ee, kps):
+    def _verify_key(self, name, inputs_key):
+        """What the batched-vs-scalar check of `name` depends on, or None when it cannot be cached.
+
+        The check is deterministic given the code of `name` and of every def it can reach (scalar and
+        batched forms), the values of the module constants those read (immutable ones only: code that
+        could mutate state is never skipped), the grasp mask and the (immutable, resident) inputs.
+        """
+        if inputs_key is None or self.batched is None:
+            return None
+        fns: list = []
+        consts: list = []
+        seen: set[str] = set()
+        todo = [name]
+        while todo:
+            n = todo.pop()
+            if n in seen:
+                continue
+            seen.add(n)
+            fn = self.scalar.get(n)
+            bfn = self.batched.get(n)
+            if not isinstance(fn, types.FunctionType) or fn.__globals__ is not self.scalar:
+                return None
+            if not isinstance(bfn, types.FunctionType):
+                return None
+            fns.append((n, fn.__code__, bfn.__code__))
+            for ref in _code_names(fn.__code__) | _code_names(bfn.__code__):
+                if ref in seen or ref in _STANDARD_NAMES or ref not in self.scalar:
+                    continue  # locals, builtins, np and the grasp helper (keyed by the mask below)
+                v = self.scalar[ref]
+                if isinstance(v, types.FunctionType):
+                    todo.append(ref)
+                    continue
+                seen.add(ref)
+                key = _value_key(v)
+                if key is None:
+                    return None
+                consts.append((ref, key))
+        g = self.grasped_ref[0]
+        return (inputs_key, g.shape, g.tobytes(), self.cfg["verify_rows"], tuple(sorted(fns, key=lambda f: f[0])),
+                tuple(sorted(consts)))
+
+    def evaluate(self, name, ee, kps, inputs_key=None):
         """(values (B,), errors [(row, msg)], vectorized)."""
         B = ee.shape[0]
         with np.errstate(all="ignore"):
             vals = None
             if self.vector_ok.get(name, True):
+                vkey = self._verify_key(name, inputs_key) if name not in self.verified else None
                 vals = self._batched_rows(name, ee, kps)
                 if vals is None:
                     self.vector_ok[name] = False
+                elif vkey is not None and vkey in _VERIFIED:  # the very same check passed before
+                    _VERIFIED.move_to_end(vkey)
+                    self.verified.add(name)
                 elif name not in self.verified:
                     rows = _verify_rows(B, self.cfg["verify_rows"])
                     ref, ref_errs = self._scalar_rows(name, ee, kps, rows)
@@ -280,6 +326,10 @@ class _Program:
                             agree = agree and abs(got - want) <= 1e-12 + 1e-9 * abs(want)
                     if agree:
                         self.verified.add(name)
+                        if vkey is not None:
+                            _VERIFIED[vkey] = True
+                            while len(_VERIFIED) > 4096:
+                                _VERIFIED.popitem(last=False)
                     else:
                         self.vector_ok[name] = False
                         vals = None
@@ -290,6 +340,35 @@ class _Program:
                 return vals, errs, True
             out, errs = self._scalar_rows(name, ee, kps, np.arange(B))
             return out, errs, False
+
+
+# Keys (see `_Program._verify_key`) of batched-vs-scalar checks that passed.
+_VERIFIED: OrderedDict = OrderedDict()
+_STANDARD_NAMES = frozenset({"np", "__builtins__", R.W.GRASP_HELPER})
+
+
+def _code_names(code) -> frozenset:
+    """Global names a code object (and the comprehensions in it) may read."""
+    names = set(code.co_names)
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            names |= _code_names(c)
+    return frozenset(names)
+
+
+def _value_key(v):
+    """An exact, hashable key of an immutable constant value; None for anything else."""
+    t = type(v)
+    if v is None or t in (bool, int, str):
+        return (t.__name__, v)
+    if t is float:
+        return ("float", v.hex())  # -0.0 and nan kept apart
+    if isinstance(v, np.generic) and v.dtype.kind in "biuf":
+        return ("np", v.dtype.str, v.tobytes())
+    if t is tuple:
+        parts = tuple(_value_key(x) for x in v)
+        return None if any(p is None for p in parts) else ("tuple", parts)
+    return None
 
 
 _ROWS: dict[tuple[int, int], list[int]] = {}
@@ -338,7 +417,7 @@ def _load(programs: dict, key: str, spec, grasped_ref: list, cfg: dict) -> bool:
     return False
 
 
-def _evaluate(prog: _Program, names, ee, kps, grasped, grasped_ref: list, cfg: dict) -> None:
+def _evaluate(prog: _Program, names, ee, kps, grasped, grasped_ref: list, cfg: dict, inputs_key=None) -> None:
     """One reply per constraint (values as raw float64), then `done`."""
     grasped_ref[0] = grasped
     if ee.flags.writeable:  # shared by every constraint that cannot write (see `mutating`)
@@ -349,7 +428,7 @@ def _evaluate(prog: _Program, names, ee, kps, grasped, grasped_ref: list, cfg: d
     B = ee.shape[0]
     for j, name in enumerate(names):
         try:
-            vals, errs, vec = prog.evaluate(name, ee, kps)
+            vals, errs, vec = prog.evaluate(name, ee, kps, inputs_key)
         except MemoryError:
             vals, errs, vec = np.full(B, np.nan), [(0, f"ran out of memory (limit {cfg['memory_mb']} MB)")], False
         except RecursionError:
@@ -404,6 +483,7 @@ def main(cfg: dict) -> None:
                 _send({"missing": key})
                 continue
             kind = inputs[0]
+            inputs_key = inputs[1] if kind in ("ref", "put") else None
             if kind == "ref":
                 got = resident.get(inputs[1])
                 if got is None:
@@ -419,7 +499,7 @@ def main(cfg: dict) -> None:
                     _send({"input_error": f"{type(exc).__name__}: {exc}"})
                     continue
             del raw
-            _evaluate(prog, names, ee, kps, grasped, grasped_ref, cfg)
+            _evaluate(prog, names, ee, kps, grasped, grasped_ref, cfg, inputs_key)
             del ee, kps
             continue
         _send({"unknown": str(op)})

@@ -17,9 +17,9 @@ from pipeline.sim import _geometry as geo
 from pipeline.types import Camera
 
 # Camera: fixed, looking down at the workspace from in front of the robot.
-CAMERA_EYE = (0.90, 0.0, 0.52)
-CAMERA_TARGET = (0.45, 0.0, 0.03)
-CAMERA_HFOV_DEG = 55.0
+CAMERA_EYE = (0.84, 0.02, 0.50)
+CAMERA_TARGET = (0.44, 0.02, 0.05)
+CAMERA_HFOV_DEG = 50.0
 
 TABLE_X = (-0.8, 1.1)  # table extent in the world, metres
 TABLE_Y = (-1.0, 1.0)
