@@ -140,7 +140,7 @@ class ClientView:
     def _frame_changed(self, t: int) -> None:
         with self._lock:
             self.rollouts.redraw_frame()
-            self.annotate.follow_view()
+            self.annotate.follow_view(frame_only=True)
             self.scene.redraw_frame()
 
     def _next_stage(self) -> None:

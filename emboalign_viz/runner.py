@@ -93,6 +93,8 @@ class SessionRecorder:
             if record.stage == "constraints":
                 common["origin"] = "edit" if output.origin == "edit" else (
                     "import" if output.origin == "import" else "run")
+            if record.stage == "keypoints" and record.backend == "user":
+                common["origin"] = "edit"
             s.save_output(record.stage, output, **common)
             self._log(record.stage, output)
             if record.stage == "selection":

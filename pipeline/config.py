@@ -38,7 +38,7 @@ class PipelineConfig:
     n_frames: int = 48  # T
     width: int = 320
     height: int = 240
-    eps: float = 2e-3  # selection threshold on the spatial cost (m^2)
+    eps: float = 1e-2  # selection threshold on the spatial cost (m^2)
     scope_mode: str = "scoped"  # "scoped" (goal/path as written) or "uniform" (Eq. 2 literally)
     lift_all: bool = False  # lift every rollout instead of stopping at the first accepted one
     fallback: str = "none"  # "none" | "min-cost"

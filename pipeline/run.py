@@ -480,7 +480,8 @@ class Trial:
         tracks: Tracks = self.outputs["tracking"]
         if tracks.get(i) is None:
             kp: Keypoints = self.outputs["keypoints"]
-            tr = self.backends.tracker.track(self.outputs["rollouts"].rollouts[i], kp.uv, ctx)
+            tr = self.backends.tracker.track(self.outputs["rollouts"].rollouts[i], kp.uv, ctx,
+                                             support_mask=self.outputs["observation"].instance_masks)
             self.outputs["tracking"] = Tracks(tracks=tracks.tracks + (tr,))
         return self.outputs["tracking"].get(i)
 

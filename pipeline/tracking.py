@@ -21,8 +21,15 @@ class Tracker(Protocol):
 
     name: str
 
-    def track(self, rollout: Rollout, query_uv: np.ndarray, ctx: StageContext) -> Track2D:
-        """Track (K, 2) query pixels from frame 0; returns (T, K) tracks."""
+    def track(
+        self, rollout: Rollout, query_uv: np.ndarray, ctx: StageContext, *, support_mask: np.ndarray | None = None
+    ) -> Track2D:
+        """Track (K, 2) query pixels from frame 0; returns (T, K) tracks.
+
+        `support_mask` is an optional (H, W) int instance-id image of frame 0 (the observation's
+        masks, as CoTracker takes a segmentation mask for its support grid): a tracker may track
+        extra support points on each instance to keep the queries on that instance.
+        """
         ...
 
 
@@ -41,10 +48,11 @@ class LKConfig:
     reacquire_px: float = 3.0  # a re-acquired point must land this close to its neighbours' prediction
     fine_win: int = 9  # second try for points the coarse step lost: this window ...
     fine_levels: int | None = 1  # ... and this many pyramid levels (None: no second try)
+    support_per_instance: int = 24  # support corners tracked per instance when a support mask is given
 
 
 def lk_step(
-    prev: np.ndarray, nxt: np.ndarray, pts: np.ndarray, config: LKConfig, init: np.ndarray | None = None
+    prev: np.ndarray, nxt: np.ndarray, pts: np.ndarray, config: LKConfig, init: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One forward-backward LK step between two grey images.
 
@@ -68,14 +76,15 @@ def lk_step(
         minEigThreshold=config.min_eig_threshold,
     )
     p0 = np.ascontiguousarray(pts, dtype=np.float32).reshape(-1, 1, 2)
+    A, B = prev, nxt
     if init is None:
-        p1, st1, err1 = cv2.calcOpticalFlowPyrLK(prev, nxt, p0, None, **lk)
-        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(nxt, prev, p1, None, **lk)
+        p1, st1, err1 = cv2.calcOpticalFlowPyrLK(A, B, p0, None, **lk)
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(B, A, p1, None, **lk)
     else:
         guess = np.ascontiguousarray(init, dtype=np.float32).reshape(-1, 1, 2)
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-        p1, st1, err1 = cv2.calcOpticalFlowPyrLK(prev, nxt, p0, guess.copy(), flags=flags, **lk)
-        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(nxt, prev, p1, p0.copy(), flags=flags, **lk)
+        p1, st1, err1 = cv2.calcOpticalFlowPyrLK(A, B, p0, guess.copy(), flags=flags, **lk)
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(B, A, p1, p0.copy(), flags=flags, **lk)
     p1 = p1.reshape(-1, 2).astype(np.float64)
     fb = np.linalg.norm(p0b.reshape(-1, 2).astype(np.float64) - pts, axis=1)
     b = config.border_px
@@ -122,8 +131,14 @@ class LucasKanadeTracker:
             raise ValueError(f"LKConfig.levels: expected >= 0, got {config.levels}.")
         self.config = config
 
-    def track(self, rollout: Rollout, query_uv: np.ndarray, ctx: StageContext | None = None) -> Track2D:
-        """Track `query_uv` (K, 2) pixels given at frame 0 through `rollout.frames`."""
+    def track(self, rollout: Rollout, query_uv: np.ndarray, ctx: StageContext | None = None, *,
+              support_mask: np.ndarray | None = None) -> Track2D:
+        """Track `query_uv` (K, 2) pixels given at frame 0 through `rollout.frames`.
+
+        With `support_mask` ((H, W) instance ids of frame 0), up to `support_per_instance` corner
+        features per instance are tracked beside the queries; a lost query is then re-acquired
+        from the support points of its own instance.
+        """
         ctx = ctx or StageContext()
         frames = np.asarray(rollout.frames)
         if frames.ndim != 4 or frames.shape[3] != 3 or frames.dtype != np.uint8:
@@ -135,20 +150,26 @@ class LucasKanadeTracker:
         if q.ndim != 2 or q.shape[1] != 2:
             raise ValueError(f"LucasKanadeTracker.track: query_uv should have shape (K, 2), got {q.shape}.")
         T, H, W = frames.shape[:3]
-        Kn = q.shape[0]
+        if support_mask is not None and np.shape(support_mask) != (H, W):
+            raise ValueError(f"LucasKanadeTracker.track: support_mask should have shape ({H}, {W}), "
+                             f"got {np.shape(support_mask)}.")
+        gray0 = cv2.cvtColor(np.ascontiguousarray(frames[0]), cv2.COLOR_RGB2GRAY)
+        pts0, groups = self._with_support(q, gray0, support_mask)
+        Kq, Kn = q.shape[0], pts0.shape[0]
         uv = np.zeros((T, Kn, 2))
         visible = np.zeros((T, Kn), dtype=bool)
         fb_error = np.full((T, Kn), np.nan)
-        uv[0] = q
+        uv[0] = pts0
         b = self.config.border_px
-        visible[0] = (
-            np.isfinite(q).all(axis=1) & (q[:, 0] >= b) & (q[:, 0] <= W - 1 - b) & (q[:, 1] >= b) & (q[:, 1] <= H - 1 - b)
-        )
+        visible[0] = (np.isfinite(pts0).all(axis=1) & (pts0[:, 0] >= b) & (pts0[:, 0] <= W - 1 - b)
+                      & (pts0[:, 1] >= b) & (pts0[:, 1] <= H - 1 - b))
         fb_error[0] = 0.0
-        grays = [cv2.cvtColor(np.ascontiguousarray(frames[0]), cv2.COLOR_RGB2GRAY)]
+        grays = [gray0]
         last_seen = np.zeros(Kn, dtype=int)  # the last frame each point was visible in
-        d0 = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
+        d0 = np.linalg.norm(pts0[:, None, :] - pts0[None, :, :], axis=2)
         np.fill_diagonal(d0, np.inf)
+        if support_mask is not None:  # guidance only from points of the same instance
+            d0[groups[:, None] != groups[None, :]] = np.inf
         for t in range(1, T):
             ctx.check()
             gray = cv2.cvtColor(np.ascontiguousarray(frames[t]), cv2.COLOR_RGB2GRAY)
@@ -160,13 +181,40 @@ class LucasKanadeTracker:
                 uv[t, active] = np.where(ok[:, None], p1, uv[t - 1, active])
                 visible[t, active] = ok
                 fb_error[t, active] = fb
-            lost = np.flatnonzero(~visible[t] & ~np.isin(np.arange(Kn), active[visible[t, active]]))
+            lost = np.flatnonzero(~visible[t])
             lost = lost[visible[last_seen[lost], lost]]
+            # Re-acquisition is tried for the queries every frame and for support points every
+            # fourth frame: they only guide, and there are many of them.
+            if t % 4:
+                lost = lost[lost < Kq]
             if lost.size:
                 self._reacquire(t, lost, grays, uv, visible, fb_error, last_seen, d0)
             last_seen[visible[t]] = t
             ctx.progress(t / (T - 1), f"tracking rollout {rollout.index}: frame {t + 1}/{T}")
-        return Track2D(rollout=rollout.index, uv=uv, visible=visible, fb_error=fb_error, backend=self.name)
+        return Track2D(rollout=rollout.index, uv=uv[:, :Kq].copy(), visible=visible[:, :Kq].copy(),
+                       fb_error=fb_error[:, :Kq].copy(), backend=self.name)
+
+    def _with_support(self, q: np.ndarray, gray0: np.ndarray, support_mask: np.ndarray | None):
+        """The queries followed by support corners per instance; and each point's instance."""
+        if support_mask is None or self.config.support_per_instance <= 0:
+            return q, np.zeros(q.shape[0], dtype=int)
+        H, W = gray0.shape
+        qi = np.clip(np.rint(q).astype(int), [0, 0], [W - 1, H - 1])
+        groups = [np.asarray(support_mask)[qi[:, 1], qi[:, 0]].astype(int)]
+        pts = [q]
+        for iid in np.unique(support_mask):
+            if iid == 0:
+                continue
+            m = cv2.erode((np.asarray(support_mask) == iid).astype(np.uint8), np.ones((5, 5), np.uint8))
+            if m.sum() < 16:
+                continue
+            c = cv2.goodFeaturesToTrack(gray0, self.config.support_per_instance, 0.01, 3, mask=m)
+            if c is None:
+                continue
+            c = c.reshape(-1, 2).astype(np.float64)
+            pts.append(c)
+            groups.append(np.full(c.shape[0], int(iid)))
+        return np.concatenate(pts), np.concatenate(groups)
 
     def _reacquire(self, t, lost, grays, uv, visible, fb_error, last_seen, d0) -> None:
         """Track lost points from the frame they were last seen in straight to frame t."""

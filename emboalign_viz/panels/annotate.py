@@ -218,13 +218,17 @@ class AnnotatePanel:
 
     # ---- redraw --------------------------------------------------------------------------------
 
-    def follow_view(self) -> None:
-        """Show this browser's rollout and frame in the inputs while "Concerns my rollout & frame" is on."""
+    def follow_view(self, frame_only: bool = False) -> None:
+        """Show this browser's rollout and frame in the inputs while "Concerns my rollout & frame" is on.
+
+        With `frame_only` (the time slider moved, up to 30 times a second) only the frame is redrawn.
+        """
         if not self.follow.value:
             return
-        r, f = self.concerned()
-        self.rollout.value = -1 if r is None else int(r)
-        self.frame.value = int(f or 0)
+        self.frame.value = int(self.state.client(self.client_id).frame)
+        if not frame_only:
+            r = self.state.selected_rollout(self.client_id)
+            self.rollout.value = -1 if r is None else int(r)
 
     def update(self) -> None:
         """Redraw the labels, suggestions and verdicts from the store."""

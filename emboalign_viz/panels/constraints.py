@@ -32,6 +32,7 @@ from emboalign_viz.program_edits import (
 DIFF_TARGETS = ("previous version", "original VLM program", "editor draft")
 SERIES_COLORS = {"rollout": "#1f77b4", "xi0": "#2878ff", "xi*": "#ff8c00", "zero": "#999999"}
 PLOT_CAP = 1e3  # |values| beyond this (and inf) are drawn at the cap; NaN at 0 and listed in words
+X_NOT_TIME = {"x": {"time": False}}  # uPlot reads x as unix time unless told
 
 
 def _md(text: str) -> str:
@@ -115,9 +116,6 @@ def versions_markdown(programs: list[ConstraintProgram], active: ConstraintProgr
         lines.append(f"| v{p.version}{mark} | {p.origin} | {'v' + str(p.parent_version) if p.parent_version else '–'}"
                      f" | {_md(off)} | {errs or '–'} |")
     return "\n".join(lines)
-
-
-X_NOT_TIME = {"x": {"time": False}}  # uPlot reads x as unix time unless told
 
 
 class ConstraintsPanel:
@@ -291,7 +289,8 @@ class ConstraintsPanel:
                 with self.list_folder:
                     for spec in prog.constraints:
                         md = self.gui.add_markdown("")
-                        cb = self.gui.add_checkbox(f"on: {spec.name}", initial_value=spec.enabled)
+                        cb = self.gui.add_checkbox("enabled", initial_value=spec.enabled,
+                                                   hint=f"switch {spec.name} on or off")
                         cb.on_update(lambda _ev, n=spec.name, c=cb: self._toggled(n, c))
                         self._rows.append((md, cb))
             self._spec_names = names
@@ -421,8 +420,8 @@ class ConstraintsPanel:
             if len(series) != len(self.plot.series):
                 with self.plot_folder:
                     old = self.plot
-                    self.plot = self.gui.add_uplot(tuple(data), tuple(series), title=old.title, aspect=1.6, scales=X_NOT_TIME,
-                                                   order=old.order)
+                    self.plot = self.gui.add_uplot(tuple(data), tuple(series), title=old.title, aspect=1.6,
+                                                   scales=X_NOT_TIME, order=old.order)
                     old.remove()
             else:
                 self.plot.series = tuple(series)

@@ -20,6 +20,7 @@ from emboalign_viz.program_edits import iterate_poses, trajectory_values
 
 ITERATE_COLOR = (220, 0, 220)
 PALETTE = ("#d62728", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
+X_NOT_TIME = {"x": {"time": False}}  # uPlot reads x as unix time unless told
 
 
 def _fmt(x: float) -> str:
@@ -76,9 +77,6 @@ def _ranges(ts: list[int]) -> str:
     return ", ".join(out)
 
 
-X_NOT_TIME = {"x": {"time": False}}  # uPlot reads x as unix time unless told
-
-
 class OptimizerPanel:
     """The "Optimizer" tab of one client, and its iterate in that client's scene.
 
@@ -120,7 +118,8 @@ class OptimizerPanel:
                                                 {"label": "objective"}), title="objective per iteration",
                                                 aspect=1.8, scales=X_NOT_TIME, visible=False)
             self.cost_plot = gui.add_uplot((np.arange(2.0), np.zeros(2)), ({"label": "iteration"}, {"label": "–"}),
-                                           title="constraint cost per iteration", aspect=1.8, scales=X_NOT_TIME, visible=False)
+                                           title="constraint cost per iteration", aspect=1.8, scales=X_NOT_TIME,
+                                           visible=False)
         self.slider.on_update(lambda _: None if self._updating else self.set_iteration(int(self.slider.value)))
         self.first_button.on_click(lambda _: self.set_iteration(0))
         self.prev_button.on_click(lambda _: self.set_iteration(self.k - 1))
@@ -185,7 +184,8 @@ class OptimizerPanel:
                     old.series = series
                     old.data = data
                 else:
-                    setattr(self, attr, self.gui.add_uplot(data, series, title=title, aspect=1.8, scales=X_NOT_TIME, order=old.order))
+                    setattr(self, attr, self.gui.add_uplot(data, series, title=title, aspect=1.8,
+                                                           scales=X_NOT_TIME, order=old.order))
                     old.remove()
 
     def set_iteration(self, k: int) -> None:

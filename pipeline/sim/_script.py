@@ -108,11 +108,15 @@ def _top(world: WorldSpec, m: int, T: np.ndarray | None = None) -> float:
 
 def _carry(world, s, tm, m, T_grasp, width, legs, R_final, release, riders=()):
     """Object m (and `riders`, which ride on it) carried along `legs` (polylines of the origin, each
-    leg timed on its own, equal shares of the carry window); the last leg turns it to R_final."""
+    leg timed on its own, its share of the carry window proportional to its length); the last leg turns
+    it to R_final."""
     T0 = world.objects[m].pose
     legs = [np.asarray(leg, dtype=np.float64) for leg in legs]
     end = tm.s_release if release else 0.9
-    cuts = _split(tm, list(np.linspace(0, 1, len(legs) + 1)), end)
+    # Each leg gets a share of the carry window proportional to its length, so the object moves at
+    # a steady pace rather than rushing the long transfer in the time of the short lift.
+    lengths = np.array([max(float(np.sum(np.linalg.norm(np.diff(leg, axis=0), axis=1))), 0.03) for leg in legs])
+    cuts = _split(tm, list(np.concatenate([[0.0], np.cumsum(lengths) / lengths.sum()])), end)
     R0 = T0[:3, :3]
     segs = [mo.Segment(cuts[k], cuts[k + 1], leg, R0, R_final if k == len(legs) - 1 else R0)
             for k, leg in enumerate(legs)]

@@ -147,6 +147,7 @@ def test_rollouts_gallery_decisions_and_evidence(make_app):
 
 def test_time_slider_play_speed_and_shortcuts(make_app):
     app = make_app()
+    app._stop.set()  # drive playback by hand only: the app's own playback thread would race the test
     view = app.view_for_server()
     state = app.state
     click(view.stages.all_button)

@@ -86,7 +86,7 @@ def test_apply_stores_a_new_version_and_shows_diffs(make_app):
     recs = [r for r in state.session.records("constraints") if r.state == "done"]
     assert len(recs) >= 2 and state.session.load_output("constraints", recs[-1].version).source == EDITED
     # The constraint list follows the new program: docstring, scope, a toggle each.
-    assert [cb.label for _, cb in panel._rows] == ["on: above", "on: stage1_path_constraint2"]
+    assert panel._spec_names == ("above", "stage1_path_constraint2") and len(panel._rows) == 2
     md = panel._rows[1][0].content
     assert "the gripper stays below 1 m" in md and "path of stage 1" in md and "scoped" in md
     # Selection, and what followed, ran again under the new version.
@@ -116,9 +116,9 @@ def test_compile_error_shows_next_to_its_constraint(make_app):
     prog = app.state.trial.program
     bad = next(c for c in prog.constraints if c.name == "stage1_path_constraint2")
     assert bad.error and "import" in bad.error.lower()
-    rows = dict((cb.label, md.content) for md, cb in view.constraints._rows)
-    assert "⚠ **error:**" in rows["on: stage1_path_constraint2"]
-    assert "⚠" not in rows["on: above"]
+    rows = dict(zip(view.constraints._spec_names, (md.content for md, _ in view.constraints._rows)))
+    assert "⚠ **error:**" in rows["stage1_path_constraint2"]
+    assert "⚠" not in rows["above"]
     assert "constraint(s) with errors" in app.state.edit_results[-1].summary()
     # The good constraint still counts: selection ran under the new version.
     assert app.state.edit_results[-1].recomputed
@@ -251,7 +251,7 @@ def rejecting_constraint(state, accepted: int, eps: float) -> tuple[str, int]:
     d = float(np.linalg.norm(end[b] - end[accepted]))
     assert d > 1e-4, "two rollouts end at the same place"
     r = d / 2
-    scale = 10 * np.sqrt(eps) / r
+    scale = float(10 * np.sqrt(eps) / r)
     x, y, z = (float(v) for v in end[accepted])
     src = (f"\n\ndef stage1_subgoal_constraint9(end_effector, keypoints):\n"
            f'    """keypoint {k} does not end where rollout {accepted} puts it"""\n'
