@@ -19,7 +19,7 @@ SCOPE_MODES: tuple[str, ...] = ("scoped", "uniform")
 class OptimizeConfig:
     """Eq. 6 as implemented (DESIGN.md section 5c)."""
 
-    lam: float = 1.0  # lambda: weight of the fidelity term
+    lam: float = 0.1  # lambda: weight of the fidelity term
     w_rot: float = 0.1  # weight of the rotation part of the fidelity term, per rad^2
     ftol: float = 1e-9  # SLSQP ftol (the same for ours and the benchmark baseline)
     maxiter: int = 200

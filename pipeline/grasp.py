@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -43,6 +44,7 @@ class AntipodalConfig:
     knn: int = 16  # neighbours for the PCA normals
     seed: int = 0
     prefer_top_down: bool = True  # score approach along -world z
+    complete_symmetric: bool = True  # add the unseen back by symmetry before sampling (one view)
 
 
 # Weights of the grasp score (they sum to 1, so quality is in [0, 1]).
@@ -73,8 +75,36 @@ def _grasp_frame(x: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
+def complete_by_symmetry(points: np.ndarray, top_band: float = 0.01) -> np.ndarray:
+    """Add the unseen back of an object seen from one side, by point reflection about its axis.
+
+    A single camera sees at most the top and two or three sides of an object on a table, so the
+    faces an antipodal grasp closes on are rarely both observed (the paper fuses a reconstructed
+    object model for the same reason). The embedded stand-in assumes the object is symmetric about
+    a vertical axis through the centre of its top face (boxes, cylinders, lids, cups): every seen
+    point (x, y, z) gets a partner (2 cx - x, 2 cy - y, z). The top face is seen whole from above,
+    so its centre is a fair estimate of the axis. Returns the seen points followed by the partners.
+    """
+    P = np.asarray(points, dtype=np.float64)
+    if len(P) < 8:
+        return P
+    top = P[P[:, 2] >= P[:, 2].max() - top_band]
+    if len(top) < 4:
+        top = P
+    c = 0.5 * (top[:, :2].min(axis=0) + top[:, :2].max(axis=0))
+    (cx, cy), _, _ = cv2.minAreaRect(top[:, :2].astype(np.float32))
+    c = np.array([cx, cy], dtype=np.float64) if np.isfinite([cx, cy]).all() else c
+    mirrored = P.copy()
+    mirrored[:, :2] = 2.0 * c - P[:, :2]
+    return np.concatenate([P, mirrored])
+
+
 class AntipodalGrasp:
-    """The embedded antipodal sampler (deterministic with `config.seed`)."""
+    """The embedded antipodal sampler (deterministic with `config.seed`).
+
+    With `config.complete_symmetric` (the default) the object's points are first completed by
+    `complete_by_symmetry`, since one view rarely shows two opposite faces.
+    """
 
     name = "embedded:antipodal-sampler"
 
@@ -101,6 +131,8 @@ class AntipodalGrasp:
         P_all = P[np.isfinite(P).all(axis=1)]
         if len(P_all) < 8:
             raise GraspError(f"object {object_name!r}: only {len(P_all)} valid points; need at least 8")
+        if cfg.complete_symmetric and normals is None:
+            P_all = complete_by_symmetry(P_all)
         rng = np.random.default_rng(cfg.seed)
         if normals is not None:
             N = np.asarray(normals, dtype=np.float64)

@@ -76,6 +76,10 @@ def retarget(track3d: Track3D, object_kp: np.ndarray, grasp: Grasp) -> Trajector
         raise ValueError(f"Shape of grasp.T_world_grasp should be (4, 4), got {T_world_grasp.shape}.")
 
     finite = np.isfinite(xyz).all(axis=-1)
+    if track3d.fill is not None:
+        # Keypoints hidden behind something still follow their object (see pipeline.spatial); only
+        # held and vanished ones carry no information about the object's motion.
+        valid = valid | (np.asarray(track3d.fill) == 1)
     T_world_obj = np.repeat(np.eye(4)[None], T, axis=0)
     residual = np.zeros(T)
     base = obj & valid[0] & finite[0]
