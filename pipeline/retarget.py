@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.geometry import make_pose
+from pipeline.geometry import make_pose, matrix_to_rotvec, rotvec_to_matrix
 from pipeline.types import Grasp, Track3D, Trajectory
 
 MIN_POINTS = 3
@@ -97,9 +97,27 @@ def retarget(track3d: Track3D, object_kp: np.ndarray, grasp: Grasp) -> Trajector
             residual[t] = np.inf
     if base.sum() < MIN_POINTS:
         residual[0] = np.inf
+    _bridge_gaps(T_world_obj, np.isfinite(residual))
     return Trajectory(
         T_world_ee=T_world_obj @ T_world_grasp,
         T_world_obj=T_world_obj,
         fit_residual=residual,
         source=f"retarget:{track3d.rollout}",
     )
+
+
+def _bridge_gaps(T_world_obj: np.ndarray, good: np.ndarray) -> None:
+    """Frames without a fit between two fitted frames get the pose interpolated between them.
+
+    Translation linearly, rotation along the geodesic; a gap at the end keeps the last fitted pose
+    (it was already held). The residual stays infinite so that the gap remains visible.
+    """
+    idx = np.flatnonzero(good)
+    for a, b in zip(idx[:-1], idx[1:]):
+        if b - a < 2:
+            continue
+        Ta, Tb = T_world_obj[a], T_world_obj[b]
+        dr = matrix_to_rotvec(Tb[:3, :3] @ Ta[:3, :3].T)
+        for t in range(a + 1, b):
+            u = (t - a) / (b - a)
+            T_world_obj[t] = make_pose(rotvec_to_matrix(u * dr) @ Ta[:3, :3], (1 - u) * Ta[:3, 3] + u * Tb[:3, 3])

@@ -160,11 +160,13 @@ def test_toggle_is_a_new_version_with_the_flag_stored(make_app):
 
 def test_eps_and_lambda_are_applied_like_the_program(make_app):
     app, view = _ready(make_app)
+    before = app.state.trial.config
     _apply(view, eps=0.05, lam=2.5)
     cfg = app.state.trial.config
     assert cfg.eps == 0.05 and cfg.optimize.lam == 2.5
     res = app.state.edit_results[-1]
-    assert not res.new_program and res.config_changes == {"eps": (0.002, 0.05), "lam": (1.0, 2.5)}
+    assert not res.new_program
+    assert res.config_changes == {"eps": (before.eps, 0.05), "lam": (before.optimize.lam, 2.5)}
     assert "selection" in res.reran and "optimize" in res.reran
     assert "eps **0.05**" in view.constraints.header.content
 

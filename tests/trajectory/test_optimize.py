@@ -89,11 +89,12 @@ def test_every_iterate_is_recorded_from_xi0():
     np.testing.assert_allclose(trace.iterates[0, :, 3:], 0.0)
     assert trace.objective[0] == pytest.approx((0.05 - 0.01) ** 2)
     assert trace.fidelity[0] == 0.0
-    np.testing.assert_allclose(trace.objective, trace.constraint_costs.sum(1) + trace.fidelity)
+    lam = OptimizeConfig().lam
+    np.testing.assert_allclose(trace.objective, trace.constraint_costs.sum(1) + lam * trace.fidelity)
     np.testing.assert_allclose(trace.iterates[-1, :, :3], traj.T_world_ee[:, :3, 3], atol=1e-12)
     assert trace.objective[-1] < trace.objective[0]
     assert trace.success and trace.nit >= 1 and trace.constraint_names == names
-    assert trace.params["method"] == "SLSQP-blockwise+batched-fd" and trace.params["lam"] == 1.0
+    assert trace.params["method"] == "SLSQP-blockwise+batched-fd" and trace.params["lam"] == lam
     assert {"w_rot", "ftol", "maxiter"} <= set(trace.params)
     # fun and jac share one evaluator round trip per point
     assert counted.calls == trace.params["evaluator_calls"] <= trace.nfev + 2

@@ -95,7 +95,7 @@ def test_residual_grows_under_deformation():
     assert traj.fit_residual[-1] > 0.003
 
 
-def test_too_few_valid_points_hold_the_last_pose():
+def test_too_few_valid_points_bridge_the_gap():
     rng = np.random.default_rng(5)
     T = 6
     obj0 = rng.normal(size=(4, 3)) * 0.03
@@ -104,8 +104,15 @@ def test_too_few_valid_points_hold_the_last_pose():
     valid = np.ones((T, 4), bool)
     valid[3, :2] = False  # only 2 valid points at frame 3
     traj = retarget(_track(xyz, valid), np.ones(4, bool), _grasp())
-    np.testing.assert_allclose(traj.T_world_obj[3], traj.T_world_obj[2])
+    # Frame 3 is interpolated between the fits of frames 2 and 4, and flagged.
+    np.testing.assert_allclose(traj.T_world_obj[3][:3, 3], 0.5 * (motion[2][:3, 3] + motion[4][:3, 3]), atol=1e-9)
     assert np.isinf(traj.fit_residual[3])
+    # A gap at the end holds the last fitted pose.
+    valid_end = valid.copy()
+    valid_end[3, :] = True
+    valid_end[5, :2] = False
+    traj_end = retarget(_track(xyz, valid_end), np.ones(4, bool), _grasp())
+    np.testing.assert_allclose(traj_end.T_world_obj[5], traj_end.T_world_obj[4])
     assert np.isfinite(traj.fit_residual[[0, 1, 2, 4, 5]]).all()
     np.testing.assert_allclose(traj.T_world_obj[4], motion[4], atol=1e-9)
     with pytest.raises(ValueError, match="object_kp"):
