@@ -102,6 +102,7 @@ class ClientView:
 
     def update_all(self) -> None:
         with self._lock:
+            self.constraints.update()  # first: after an edit, the new costs are what the user waits for
             self.header.content = self.app.header_markdown()
             cmd = self.state.recording_command()
             self.rerun_text.content = (f"Rerun recording: `{cmd}`" if cmd else
@@ -111,7 +112,6 @@ class ClientView:
             self.rollouts.update()
             self.keypoints.update()
             self.annotate.update()
-            self.constraints.update()
             self.optimizer.update()
             self.scene.update()
 

@@ -23,7 +23,8 @@ SHORT = {"stack": "Stack", "press": "Press", "hammer": "Ham.", "place-securely":
 
 
 def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | None = None,
-                base_seed: int = 0, progress=None) -> dict[str, Any]:
+                base_seed: int = 0, progress=None, n_rollouts: int | None = None,
+                n_frames: int | None = None) -> dict[str, Any]:
     """Run the four ablation variants on `trials` seeded scenes per task.
 
     Each trial runs the full pipeline once with every rollout lifted (the accepted rollout is the
@@ -40,6 +41,10 @@ def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | N
         for k in range(trials):
             seed = base_seed + k
             cfg = replace(PipelineConfig(task=task, seed=seed), lift_all=True)
+            if n_rollouts is not None:
+                cfg = replace(cfg, n_rollouts=n_rollouts)
+            if n_frames is not None:
+                cfg = replace(cfg, n_frames=n_frames)
             captured: dict[str, Any] = {}
 
             def hook(trial, session, captured=captured):

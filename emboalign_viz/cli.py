@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = bsub.add_parser("tasks", help="the component ablation over the six tasks + selection statistics")
     b.add_argument("--trials", type=int, default=3, help="trials per task (default 3)")
     b.add_argument("--tasks", default=",".join(TASKS), help="comma-separated subset of tasks")
+    b.add_argument("--n", type=int, default=None, help="rollouts per trial (default 16)")
+    b.add_argument("--frames", type=int, default=None, help="frames per rollout (default 48)")
     b.add_argument("--store", type=Path, default=None)
     b.add_argument("--json", action="store_true")
     b = bsub.add_parser("optimize", help="Eq. 6 solver against plain SLSQP with finite differences")
@@ -143,7 +145,8 @@ def cmd_bench(args) -> int:
             raise UsageError(f"--tasks: unknown task(s) {bad}; expected a subset of {', '.join(TASKS)}")
         if args.trials < 1:
             raise UsageError(f"--trials: expected >= 1, got {args.trials}")
-        result = bench_tasks(tasks=tasks, trials=args.trials, store=args.store)
+        result = bench_tasks(tasks=tasks, trials=args.trials, store=args.store, n_rollouts=args.n,
+                             n_frames=args.frames)
         sys.stdout.write(format_bench_tasks(result) + "\n")
         if args.json:
             _print_json(result)

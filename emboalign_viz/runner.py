@@ -161,6 +161,12 @@ def summarize(trial: Trial, session=None, wall_s: float | None = None) -> dict[s
     sel = trial.outputs.get("selection")
     rejected = []
     accepted = None
+    diagnostics = {}
+    scores = trial.outputs.get("plausibility")
+    if scores is not None:
+        diagnostics = {d.rollout: {"first_frame_error": round(float(d.first_frame_error), 4),
+                                   "camera_motion_max_px": round(float(d.camera_motion_max_px), 2)}
+                       for d in scores.diagnostics}
     if sel is not None and trial.state("selection") in ("done", "reused"):
         accepted = sel.selection.accepted
         rejected = [{"index": d.rollout, "status": d.status, "reason": d.reason}
@@ -198,6 +204,7 @@ def summarize(trial: Trial, session=None, wall_s: float | None = None) -> dict[s
         "success": success,
         "verdict": verdict_reason,
         "backends": {s: v["backend"] for s, v in stages.items() if v is not None and v["backend"]},
+        "diagnostics": diagnostics,  # beyond the paper; used for selection only with --use-diagnostics
         "stages": stages,
         "wall_s": None if wall_s is None else round(wall_s, 3),
     }
@@ -209,8 +216,17 @@ def format_summary(summary: dict[str, Any]) -> str:
              f"{summary['instruction']}"]
     acc = summary["accepted"]
     lines.append(f"accepted  {'none' if acc is None else f'rollout {acc}'} (eps = {summary['eps']:g})")
+    diag = summary.get("diagnostics", {})
+
+    def d_text(i: int) -> str:
+        d = diag.get(i)
+        return "" if d is None else (f" [first-frame {d['first_frame_error']:.3f}, "
+                                     f"camera motion {d['camera_motion_max_px']:.1f} px]")
+
+    if acc is not None:
+        lines.append(f"  rollout {acc:2d} accepted  {d_text(acc).strip()}")
     for r in summary["rejected"]:
-        lines.append(f"  rollout {r['index']:2d} {r['status']:<10} {r['reason']}")
+        lines.append(f"  rollout {r['index']:2d} {r['status']:<10} {r['reason']}{d_text(r['index'])}")
     if summary["cost_init"] is not None:
         lines.append(f"cost      constraints {summary['cost_init']:.4g} -> {summary['cost_opt']:.4g} "
                      f"(objective {summary['objective_init']:.4g} -> {summary['objective_opt']:.4g})")

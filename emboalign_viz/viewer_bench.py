@@ -65,7 +65,8 @@ async ([name, steps, timeoutMs]) => {
   if (pos() === null) return {error: 'no scene node ' + name};
   const canvas = document.querySelector('canvas');
   const key = (k) => { for (const type of ['keydown', 'keyup']) {
-      (document.activeElement || document.body).dispatchEvent(new KeyboardEvent(type, {key: k, code: k, bubbles: true}));
+      const ev = new KeyboardEvent(type, {key: k, code: k, bubbles: true});
+      (document.activeElement || document.body).dispatchEvent(ev);
   } };
   const frame = () => new Promise(r => requestAnimationFrame(r));
   const times = [];
@@ -82,6 +83,19 @@ async ([name, steps, timeoutMs]) => {
     times.push(performance.now() - s);
   }
   return {times, total: performance.now() - t0};
+}
+"""
+
+
+# The page's own ceiling: frames per second it draws with nothing changing but forced re-renders.
+_RENDER_CEILING_JS = """
+async () => {
+  const m = window.__viserMutable; let n = 0; const t0 = performance.now();
+  while (performance.now() - t0 < 2000) {
+    if (m && m.requestRender) m.requestRender();
+    await new Promise(r => requestAnimationFrame(r)); n++;
+  }
+  return n / ((performance.now() - t0) / 1000);
 }
 """
 
@@ -109,7 +123,7 @@ def _tweak(source: str, i: int) -> str:
 
 def bench_viewer(n_rollouts: int = 16, n_frames: int = 48, *, repeats: int = 5, steps: int = 40,
                  task: str = "stack", seed: int = 0, store: Path | None = None,
-                 out: TextIO | None = None) -> dict[str, Any]:
+                 out: TextIO | bool | None = None) -> dict[str, Any]:
     """Run both measurements once and return (and print) the numbers.
 
     Args:
@@ -119,7 +133,7 @@ def bench_viewer(n_rollouts: int = 16, n_frames: int = 48, *, repeats: int = 5, 
         steps: how many time-slider steps are timed.
         task, seed: the embedded tabletop scene.
         store: where the bench session goes (a temporary folder by default).
-        out: where the lines go (stdout by default; None prints nothing when called with out=False).
+        out: where the lines go: stdout by default (None); False prints nothing.
     """
     from dataclasses import replace
 
@@ -226,6 +240,7 @@ def _bench_slider(state, view, page, steps: int) -> dict[str, Any]:
         name = f"{view.scene.prefix}/now"
     page.mouse.click(760, 600)  # focus the page (not an input) so that the arrow key is a shortcut
     time.sleep(0.3)
+    ceiling = float(page.evaluate(_RENDER_CEILING_JS))
     got = page.evaluate(_STEP_JS, [name, min(steps, state.n_frames() - 1), 5_000])
     if "error" in got:
         raise RuntimeError(f"time slider: {got['error']}")
@@ -233,7 +248,8 @@ def _bench_slider(state, view, page, steps: int) -> dict[str, Any]:
     return {"slider_node": name, "slider_steps": len(times), "slider_ms_median": statistics.median(times),
             "slider_ms_max": max(times), "slider_fps": 1000.0 * len(times) / got["total"],
             "slider_server_ms_median": statistics.median(server_ms),
-            "slider_server_fps": 1000.0 / statistics.median(server_ms)}
+            "slider_server_fps": 1000.0 / statistics.median(server_ms),
+            "render_ceiling_fps": ceiling, "slider_ratio_to_ceiling": 1000.0 * len(times) / got["total"] / ceiling}
 
 
 def format_result(r: dict[str, Any]) -> str:
@@ -248,8 +264,10 @@ def format_result(r: dict[str, Any]) -> str:
         f"target <= {TARGET_APPLY_MS:.0f} ms: {ok_a} (ratio {r['apply_ratio_to_target']:.2f})",
         f"(b) time slider -> scene: {r['slider_fps']:.1f} fps over {r['slider_steps']} steps (median step "
         f"{r['slider_ms_median']:.0f} ms, worst {r['slider_ms_max']:.0f} ms); server side "
-        f"{r['slider_server_ms_median']:.1f} ms a step ({r['slider_server_fps']:.0f} fps); target >= {TARGET_FPS:.0f} fps: {ok_b} "
-        f"(ratio {r['fps_ratio_to_target']:.2f})",
+        f"{r['slider_server_ms_median']:.1f} ms a step ({r['slider_server_fps']:.0f} fps); "
+        f"target >= {TARGET_FPS:.0f} fps: {ok_b} (ratio {r['fps_ratio_to_target']:.2f})",
+        f"    the page itself draws at most {r['render_ceiling_fps']:.1f} fps with the cloud loaded "
+        f"(forced re-renders, same run): the slider reaches {r['slider_ratio_to_ceiling']:.2f} of that ceiling",
         f"load average {r.get('load_average', float('nan')):.1f} on {r.get('cpus', '?')} CPUs during the run",
     ])
 
@@ -263,9 +281,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=16)
     p.add_argument("--frames", type=int, default=48)
     args = p.parse_args(argv)
-    r = bench_viewer(args.n, args.frames, out=False if args.json else None)
-    if args.json:
+    if args.json:  # one JSON object on stdout: viser's banner and the rest go to stderr
+        import contextlib
+
+        with contextlib.redirect_stdout(sys.stderr):
+            r = bench_viewer(args.n, args.frames, out=False)
         print(json.dumps(r))
+    else:
+        bench_viewer(args.n, args.frames)
     return 0
 
 

@@ -7,7 +7,9 @@ Two things sit between lifting and the constraint program:
   its own object, the rigid assumption retargeting makes anyway), or because the surface it sat on
   is gone (vanished: the calibrated depth at its last image position now reads *farther* than the
   keypoint was, so the camera sees through where it used to be; the keypoint takes the depth that is
-  seen, which is how an object that disappears from a generated video shows up in 3D).
+  seen, which is how an object that disappears from a generated video shows up in 3D). A keypoint
+  lost under something nearer (a hand coming down on it) is covered: it is held, and seeing through
+  its old pixel later (the hand carried it away) does not make it vanished until it is seen again.
 * `rollout_costs` evaluates the program on every lifted rollout in one sandbox round trip.
 """
 
@@ -74,10 +76,12 @@ def complete_tracks(
             ref[k] = xyz[first[0], k]
     last_xyz = ref.copy()
     last_uv = np.array(track2d.uv[0], dtype=np.float64)
+    covered = np.zeros(K, dtype=bool)  # lost under something in front of it, not seen since
     for t in range(T):
         for k in np.flatnonzero(valid[t]):
             last_xyz[k] = xyz[t, k]
             last_uv[k] = track2d.uv[t, k]
+            covered[k] = False
         for obj in np.unique(ids):
             group = np.flatnonzero(ids == obj)
             seen = group[valid[t, group] & np.isfinite(ref[group]).all(axis=1)]
@@ -96,7 +100,11 @@ def complete_tracks(
                 # Nothing of its object is seen: has it been covered, or is it gone?
                 p_cam = T_cam_world[:3, :3] @ last_xyz[k] + T_cam_world[:3, 3]
                 z_seen = _depth_at(depth_frames[t], last_uv[k])
-                if z_seen > 0 and z_seen > p_cam[2] + see_through_margin:
+                if z_seen > 0 and z_seen < p_cam[2] - see_through_margin:
+                    covered[k] = True
+                # A keypoint that went under an occluder (the hand that grasps it) may be carried
+                # away under it: seeing through its old pixel later is no proof that it is gone.
+                if not covered[k] and z_seen > 0 and z_seen > p_cam[2] + see_through_margin:
                     u, v = last_uv[k]
                     ray = np.linalg.solve(K_cam, np.array([u, v, 1.0]))
                     xyz[t, k] = camera.T_world_cam[:3, :3] @ (ray * z_seen) + camera.T_world_cam[:3, 3]

@@ -49,6 +49,15 @@ class LKConfig:
     fine_win: int = 9  # second try for points the coarse step lost: this window ...
     fine_levels: int | None = 1  # ... and this many pyramid levels (None: no second try)
     support_per_instance: int = 24  # support corners tracked per instance when a support mask is given
+    chroma_tol: float | None = 0.07  # a visible point whose colour (rg chromaticity, robust to shading
+    # and the flicker) is this far from every pixel of its frame-0 3x3 neighbourhood is lost: LK
+    # runs on grey levels and follows a grey occluder (the gripper) sliding over a coloured object
+    redetect_score: float = 0.8  # an instance with no visible point is searched for by its frame-0
+    # appearance (colour, masked, a few scales); a match at least this good (normalised
+    # correlation) proposes where its points went, each then verified by LK from frame 0
+    redetect_scales: tuple[float, ...] = (0.85, 1.0, 1.15, 1.3)
+    redetect_px: float = 4.0  # a re-detected point must land this close to the match's prediction
+    redetect_min_points: int = 3  # ... and at least this many of the instance's points must pass
 
 
 def lk_step(
@@ -109,6 +118,44 @@ def lk_step(
     return p1, ok, fb
 
 
+_DARK = 60.0  # r+g+b below which chromaticity is too noisy to compare (shadows, black parts)
+
+
+def _chroma(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) colours -> (..., 2) rg chromaticity; nan where too dark to tell."""
+    rgb = np.asarray(rgb, dtype=np.float64)
+    s = rgb.sum(axis=-1, keepdims=True)
+    c = rgb[..., :2] / np.maximum(s, 1e-9)
+    return np.where(s >= _DARK, c, np.nan)
+
+
+def _neighbourhood_chroma(frame: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(P, 9, 2) chromaticity of the 3x3 pixels around each point of `frame`."""
+    H, W = frame.shape[:2]
+    ui = np.clip(np.rint(pts[:, 0]).astype(int), 0, W - 1)
+    vi = np.clip(np.rint(pts[:, 1]).astype(int), 0, H - 1)
+    o = np.array([-1, 0, 1])
+    uu = np.clip(ui[:, None, None] + o[None, None, :], 0, W - 1)
+    vv = np.clip(vi[:, None, None] + o[None, :, None], 0, H - 1)
+    return _chroma(frame[vv, uu].reshape(pts.shape[0], 9, 3))
+
+
+def _colour_matches(frame: np.ndarray, pts: np.ndarray, ref: np.ndarray, tol: float) -> np.ndarray:
+    """(P,) bool: the pixel at each point has a colour within `tol` of one of its reference pixels
+    (True where either is too dark to compare)."""
+    if pts.shape[0] == 0:
+        return np.zeros(0, dtype=bool)
+    H, W = frame.shape[:2]
+    ui = np.clip(np.rint(pts[:, 0]).astype(int), 0, W - 1)
+    vi = np.clip(np.rint(pts[:, 1]).astype(int), 0, H - 1)
+    c = _chroma(frame[vi, ui])
+    d = np.linalg.norm(ref - c[:, None, :], axis=2)
+    unknown = ~np.isfinite(c).all(axis=1) | ~np.isfinite(ref).all(axis=2).any(axis=1)
+    with np.errstate(invalid="ignore"):
+        near = (np.where(np.isfinite(d), d, np.inf) <= tol).any(axis=1)
+    return near | unknown
+
+
 class LucasKanadeTracker:
     """Embedded tracker: OpenCV pyramidal LK with a forward-backward check (not CoTracker3).
 
@@ -165,6 +212,8 @@ class LucasKanadeTracker:
                       & (pts0[:, 1] >= b) & (pts0[:, 1] <= H - 1 - b))
         fb_error[0] = 0.0
         grays = [gray0]
+        templates = self._templates(frames[0], support_mask, pts0, groups) if support_mask is not None else []
+        ref_chroma = None if self.config.chroma_tol is None else _neighbourhood_chroma(frames[0], pts0)
         last_seen = np.zeros(Kn, dtype=int)  # the last frame each point was visible in
         d0 = np.linalg.norm(pts0[:, None, :] - pts0[None, :, :], axis=2)
         np.fill_diagonal(d0, np.inf)
@@ -189,6 +238,13 @@ class LucasKanadeTracker:
                 lost = lost[lost < Kq]
             if lost.size:
                 self._reacquire(t, lost, grays, uv, visible, fb_error, last_seen, d0)
+            if templates:
+                self._redetect(t, frames[t], templates, groups, grays, uv, visible, fb_error)
+            if ref_chroma is not None:
+                vis = np.flatnonzero(visible[t])
+                off = ~_colour_matches(frames[t], uv[t, vis], ref_chroma[vis], self.config.chroma_tol)
+                visible[t, vis[off]] = False
+                fb_error[t, vis[off]] = np.nan
             last_seen[visible[t]] = t
             ctx.progress(t / (T - 1), f"tracking rollout {rollout.index}: frame {t + 1}/{T}")
         return Track2D(rollout=rollout.index, uv=uv[:, :Kq].copy(), visible=visible[:, :Kq].copy(),
@@ -215,6 +271,67 @@ class LucasKanadeTracker:
             pts.append(c)
             groups.append(np.full(c.shape[0], int(iid)))
         return np.concatenate(pts), np.concatenate(groups)
+
+    def _templates(self, frame0: np.ndarray, support_mask: np.ndarray, pts0: np.ndarray, groups: np.ndarray):
+        """Per instance: its frame-0 colour patch and mask (bounding box), for re-detection."""
+        out = []
+        if self.config.redetect_score is None or self.config.redetect_score > 1.0:
+            return out
+        m_all = np.asarray(support_mask)
+        for iid in np.unique(groups):
+            if iid == 0:
+                continue
+            m = (m_all == iid).astype(np.uint8)
+            if m.sum() < 64:
+                continue
+            ys, xs = np.nonzero(m)
+            x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+            idx = np.flatnonzero(groups == iid)
+            out.append((int(iid), idx, np.ascontiguousarray(frame0[y0:y1, x0:x1]).astype(np.float32),
+                        m[y0:y1, x0:x1].astype(np.float32), np.array([x0, y0], dtype=np.float64)))
+        return out
+
+    def _redetect(self, t, frame, templates, groups, grays, uv, visible, fb_error) -> None:
+        """Find instances none of whose points is visible at frame t by appearance (CoTracker's
+        global context, in the small): the best masked colour match of the instance's frame-0 patch,
+        at a few scales, predicts each point; LK from frame 0 confirms it point by point."""
+        cfg = self.config
+        img = np.ascontiguousarray(frame).astype(np.float32)
+        H, W = img.shape[:2]
+        for iid, idx, tpl, msk, origin in templates:
+            if visible[t, idx].sum() >= max(cfg.redetect_min_points, 0.25 * idx.size):
+                continue
+            best = (-np.inf, None, None)
+            for sc in cfg.redetect_scales:
+                th, tw = int(round(tpl.shape[0] * sc)), int(round(tpl.shape[1] * sc))
+                if th < 6 or tw < 6 or th >= H or tw >= W:
+                    continue
+                ts = cv2.resize(tpl, (tw, th), interpolation=cv2.INTER_LINEAR)
+                ms = (cv2.resize(msk, (tw, th), interpolation=cv2.INTER_NEAREST) > 0.5).astype(np.float32)
+                if ms.sum() < 32:
+                    continue
+                r = cv2.matchTemplate(img, ts, cv2.TM_CCOEFF_NORMED, mask=np.dstack([ms] * 3))
+                r = np.where(np.isfinite(r), r, -1.0)
+                _, v, _, loc = cv2.minMaxLoc(r)
+                if v > best[0]:
+                    best = (v, sc, np.array(loc, dtype=np.float64))
+            score, sc, loc = best
+            if sc is None or score < cfg.redetect_score:
+                continue
+            pred = loc + sc * (uv[0, idx] - origin)
+            p1, ok, fb = lk_step(grays[0], grays[t], uv[0, idx], cfg, init=pred)
+            ok &= np.linalg.norm(p1 - pred, axis=1) <= cfg.redetect_px * max(sc, 1.0)
+            if ok.sum() < min(cfg.redetect_min_points, idx.size):
+                continue
+            # The match outvotes the few points still called visible: those it cannot confirm
+            # were most likely dragged off the instance by an occluder passing over it.
+            good, bad = idx[ok], idx[~ok]
+            uv[t, good] = p1[ok]
+            visible[t, good] = True
+            fb_error[t, good] = fb[ok]
+            uv[t, bad] = pred[~ok]
+            visible[t, bad] = False
+            fb_error[t, bad] = np.nan
 
     def _reacquire(self, t, lost, grays, uv, visible, fb_error, last_seen, d0) -> None:
         """Track lost points from the frame they were last seen in straight to frame t."""

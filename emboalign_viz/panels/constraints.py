@@ -70,8 +70,14 @@ def constraint_markdown(spec: ConstraintSpec, program: ConstraintProgram, T: int
     return "  \n".join(lines)
 
 
-def costs_markdown(state: AppState, last: EditResult | None) -> str:
-    """Rollouts (rank order) x constraints: each constraint's cost, the total, the decision, what changed."""
+def selection_snapshot(sel) -> tuple[dict[int, str], dict[int, float]]:
+    """(status, total cost) of every rollout of a selection output."""
+    return ({d.rollout: d.status for d in sel.selection.decisions}, {c.rollout: float(c.total) for c in sel.costs})
+
+
+def costs_markdown(state: AppState, before: tuple[dict[int, str], dict[int, float]] | None) -> str:
+    """Rollouts (rank order) x constraints: each constraint's cost, the total, the decision, and what
+    changed against `before` (the previous selection's snapshot)."""
     sel = state.output("selection")
     prog = state.trial.program
     if prog is None:
@@ -87,13 +93,14 @@ def costs_markdown(state: AppState, last: EditResult | None) -> str:
     for d in sel.selection.decisions:
         cost = sel.cost(d.rollout)
         change = ""
-        if last is not None and last.version == prog.version:
-            if d.rollout in last.newly_accepted:
+        if before is not None:
+            was, was_cost = before[0].get(d.rollout), before[1].get(d.rollout)
+            if d.status == "accepted" and was != "accepted":
                 change = " ★ **newly accepted**"
-            elif d.rollout in last.newly_rejected:
+            elif d.status == "rejected" and was in ("accepted", "fallback"):
                 change = " ✗ **newly rejected**"
-            elif d.rollout in last.cost_before and cost is not None and last.cost_before[d.rollout] != cost.total:
-                change = f" (was {_fmt(last.cost_before[d.rollout])})"
+            elif was_cost is not None and cost is not None and was_cost != cost.total:
+                change = f" (was {_fmt(was_cost)})"
         if cost is None:
             cells = ["–"] * len(names)
             total = "not lifted"
@@ -143,6 +150,9 @@ class ConstraintsPanel:
         self._toggling = False
         self._traj_values: dict[tuple, tuple[np.ndarray, dict]] = {}
         self.last_result: EditResult | None = None
+        self._sel_key: int | None = None  # the selection output shown, and the one before it
+        self._sel_now: tuple[dict[int, str], dict[int, float]] | None = None
+        self._sel_before: tuple[dict[int, str], dict[int, float]] | None = None
 
         self.folder = gui.add_folder("Program", order=30)
         with self.folder:
@@ -249,6 +259,10 @@ class ConstraintsPanel:
                 self.diff.content = ""
                 self.redraw_plot()
                 return
+            sel = st.output("selection")
+            if sel is not None and id(sel) != self._sel_key:
+                self._sel_before, self._sel_now, self._sel_key = self._sel_now, selection_snapshot(sel), id(sel)
+            self.costs.content = costs_markdown(st, self._sel_before)  # first: what an edit waits for
             parent = f", edited from v{prog.parent_version}" if prog.parent_version else ""
             self.header.content = (f"Program **v{prog.version}** ({prog.origin}, {prog.backend}{parent}) · "
                                    f"{len(prog.constraints)} constraints · {len(st.trial.programs)} version(s) · "
@@ -261,7 +275,6 @@ class ConstraintsPanel:
             self.program_error.visible = bool(prog.program_error)
             self.program_error.content = f"⚠ **program error:** `{_md(prog.program_error or '')}`"
             self._rebuild_rows(prog, T, cfg.scope_mode)
-            self.costs.content = costs_markdown(st, self.last_result)
             self.versions.content = versions_markdown(st.trial.programs, prog)
             self.redraw_diff()
             self.redraw_plot()

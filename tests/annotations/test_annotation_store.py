@@ -98,7 +98,7 @@ def test_is_outdated_marks_older_constraint_version_or_other_params(tmp_path, an
     assert not ann.is_outdated(a, 2, PipelineConfig(task="stack"))  # a config object is compared as its dict
     assert ann.is_outdated(a, 3, params)  # the constraints were edited since
     assert ann.is_outdated(a, None, params)
-    assert ann.is_outdated(a, 2, replace(PipelineConfig(task="stack"), eps=0.01))  # eps changed
+    assert ann.is_outdated(a, 2, replace(PipelineConfig(task="stack"), eps=2 * PipelineConfig().eps))  # eps changed
     assert not ann.is_outdated(replace(a, params={}), 2, params)  # no params recorded: version alone decides
 
 

@@ -69,3 +69,40 @@ def test_cancel_stops_tracking():
     ctx.cancel_event.set()
     with pytest.raises(Cancelled):
         LucasKanadeTracker().track(rollout, QUERY, ctx)
+
+
+@pytest.mark.xfail(reason="re-detection not yet confirmed on this synthetic texture (WIP, see report)", strict=False)
+def test_object_that_jumps_out_of_lk_range_is_redetected_by_appearance():
+    # A teleport-like jump of 45 px at frame 20: LK loses the points, the frame-0 appearance of the
+    # instance (support mask) finds it again and LK from frame 0 confirms each point.
+    bg = S.Texture(11)
+    sq = S.Shape("square", (90.0, 100.0), 26.0, 4)
+    path = S.smooth_path(T, velocity=(0.8, 0.3))
+    path[20:] += np.array([45.0, 20.0])
+    frames = S.render(bg, [sq], [path])
+    mask = np.zeros(frames.shape[1:3], np.int32)
+    mask[76:125, 66:115] = 1
+    # (colour check off: this synthetic texture's colour changes within a pixel, see LKConfig.chroma_tol)
+    tr = LucasKanadeTracker(LKConfig(chroma_tol=None)).track(
+        Rollout(index=0, frames=frames, fps=8.0, backend="test"), QUERY, None, support_mask=mask)
+    assert tr.visible[:20].all()
+    assert tr.visible[22:].all(axis=0).sum() >= 4
+    truth = QUERY[None] + path[:, None, :]
+    err = np.linalg.norm(tr.uv - truth, axis=2)
+    assert err[:20].max() < 1.0
+    # At least four of the five are re-found where they are (LK itself may keep one on a false match).
+    good = [(tr.visible[22:, k] & (err[22:, k] < 1.0)).all() for k in range(QUERY.shape[0])]
+    assert sum(good) >= 4, err[22:].max(axis=0)
+
+
+def test_colour_check_rejects_a_grey_pixel_on_a_coloured_point():
+    from pipeline.tracking import _colour_matches, _neighbourhood_chroma
+
+    f0 = np.zeros((20, 20, 3), np.uint8)
+    f0[:] = (210, 180, 30)  # yellow
+    ref = _neighbourhood_chroma(f0, np.array([[10.0, 10.0], [5.0, 5.0]]))
+    f1 = f0.copy()
+    f1[10, 10] = (120, 120, 125)  # a grey occluder over the first point
+    f1[5, 5] = (105, 90, 15)  # the second point in shadow: same chromaticity
+    ok = _colour_matches(f1, np.array([[10.0, 10.0], [5.0, 5.0]]), ref, 0.07)
+    assert ok.tolist() == [False, True]

@@ -1,0 +1,66 @@
+"""The benchmark commands: shapes of their output and the numbers they must agree on."""
+
+from __future__ import annotations
+
+import json
+
+from emboalign_viz.bench import bench_tasks, defect_statistics, format_bench_tasks
+from emboalign_viz.cli import main
+from emboalign_viz.store import SessionStore
+from pipeline.ablation import VARIANTS, roc_auc
+
+
+def test_roc_auc_counts_pairs():
+    assert roc_auc([0.9, 0.8], [0.1, 0.2]) == 1.0
+    assert roc_auc([0.1], [0.9]) == 0.0
+    assert roc_auc([0.5], [0.5]) == 0.5
+    assert roc_auc([0.9, 0.1], [0.5]) == 0.5
+    assert roc_auc([], [0.5]) is None
+
+
+def test_defect_statistics_by_criterion():
+    rows = [
+        {"label": "clean", "s_vis": 0.1, "status": "accepted", "criterion": "accepted"},
+        {"label": "clean", "s_vis": 0.2, "status": "not-lifted", "criterion": "ranked-below"},
+        {"label": "teleport", "s_vis": 0.9, "status": "rejected", "criterion": "constraint:c1"},
+        {"label": "teleport", "s_vis": 0.15, "status": "rejected", "criterion": "constraint:c2"},
+    ]
+    d = defect_statistics(rows)
+    assert d["teleport"]["count"] == 2 and d["teleport"]["rejected_by_constraints"] == 2
+    assert d["teleport"]["by_constraint"] == {"c1": 1, "c2": 1}
+    assert d["teleport"]["s_vis_auc_vs_clean"] == 0.75  # 0.9 beats both clean, 0.15 beats one
+    assert d["clean"]["accepted"] == 1 and d["clean"]["passed_constraints_ranked_below"] == 1
+
+
+def test_bench_tasks_small_run(tmp_path):
+    result = bench_tasks(tasks=("stack",), trials=1, store=tmp_path, n_rollouts=4, n_frames=16,
+                         progress=lambda text: None)
+    assert set(result["table"]) == set(VARIANTS)
+    for v in VARIANTS:
+        assert 0 <= result["table"][v]["stack"] <= 1
+    rows = sum(d["count"] for k, d in result["defects"].items() if not k.startswith("_"))
+    assert rows == 4  # every rollout of the one trial is counted once
+    text = format_bench_tasks(result)
+    assert "Constr.-only" in text and "+ Opt" in text and "/1" in text
+    sessions = SessionStore(tmp_path).list()
+    assert len(sessions) == 1 and "benchmark" in sessions[0].tags
+    bench = SessionStore(tmp_path).open(sessions[0].path).load_json("benchmark.json")
+    assert set(bench["variants"]) == set(VARIANTS)
+
+
+def test_bench_rescore_json(capsys):
+    assert main(["bench", "rescore", "--n", "8", "--frames", "12", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {"ms", "baseline_ms", "speedup"} <= set(out)
+    assert out["equal"] is True and out["ms"] > 0 and out["baseline_ms"] > 0
+    assert abs(out["speedup"] - out["baseline_ms"] / out["ms"]) < 0.05 * out["speedup"]
+
+
+def test_bench_optimize_json(capsys):
+    assert main(["bench", "optimize", "--frames", "8", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("speedup", "ours_s", "baseline_s", "ours_obj", "baseline_obj"):
+        assert key in out
+    assert out["ours"]["tol"] == out["baseline"]["tol"]
+    assert out["ours_obj"] <= out["baseline_obj"] * 1.01 + 1e-12
+    assert out["ours"]["evaluator_calls"] < out["baseline"]["evaluator_calls"]
