@@ -77,6 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true")
     b.add_argument("--n", type=int, default=32)
     b.add_argument("--frames", type=int, default=48)
+    b = bsub.add_parser("viewer", help="the app: Apply -> costs in the browser; time slider -> scene (headless Chromium)")
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--n", type=int, default=16)
+    b.add_argument("--frames", type=int, default=48)
 
     p = sub.add_parser("constraints", help="constraint programs")
     csub = p.add_subparsers(dest="constraints", required=True)
@@ -150,6 +154,18 @@ def cmd_bench(args) -> int:
         sys.stdout.write(format_bench_tasks(result) + "\n")
         if args.json:
             _print_json(result)
+        return 0
+    if args.bench == "viewer":
+        import contextlib
+
+        from emboalign_viz.viewer_bench import bench_viewer
+
+        if args.json:  # viser prints its banner to stdout; keep stdout one JSON object
+            with contextlib.redirect_stdout(sys.stderr):
+                result = bench_viewer(args.n, args.frames, out=False)
+            _print_json(result)
+        else:
+            bench_viewer(args.n, args.frames)
         return 0
     if args.bench == "optimize":
         from emboalign_viz.bench import bench_optimize_cli
