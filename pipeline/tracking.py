@@ -49,9 +49,11 @@ class LKConfig:
     fine_win: int = 9  # second try for points the coarse step lost: this window ...
     fine_levels: int | None = 1  # ... and this many pyramid levels (None: no second try)
     support_per_instance: int = 24  # support corners tracked per instance when a support mask is given
-    chroma_tol: float | None = 0.07  # a visible point whose colour (rg chromaticity, robust to shading
-    # and the flicker) is this far from every pixel of its frame-0 3x3 neighbourhood is lost: LK
-    # runs on grey levels and follows a grey occluder (the gripper) sliding over a coloured object
+    chroma_tol: float | None = None  # e.g. 0.07: a visible point whose colour (rg chromaticity,
+    # robust to shading) is this far from every pixel of its frame-0 3x3 neighbourhood is lost: LK
+    # runs on grey levels and follows a grey occluder (the gripper) sliding over a coloured object.
+    # Off by default: measured on the tabletop it fixes place-securely but breaks stack, where the
+    # points that slid onto the gripper were the only ones still following the carried block.
     redetect_score: float = 0.8  # an instance with no visible point is searched for by its frame-0
     # appearance (colour, masked, a few scales); a match at least this good (normalised
     # correlation) proposes where its points went, each then verified by LK from frame 0
