@@ -27,7 +27,8 @@ class DiagnosticsConfig:
     object_margin_px: int = 8  # corners closer than this to an object mask are not used
     ransac_px: float = 1.0  # RANSAC inlier threshold of the similarity fit
     min_points: int = 6  # below this many tracked corners a frame's motion is carried from the last
-    lk: LKConfig = field(default_factory=lambda: LKConfig(fb_threshold_px=1.0))
+    # Background corners move little, so one LK pass suffices (no fine second try).
+    lk: LKConfig = field(default_factory=lambda: LKConfig(fb_threshold_px=1.0, fine_levels=None, max_iter=15))
 
 
 def first_frame_error(frame0: np.ndarray, image: np.ndarray, blur_sigma: float = 1.0) -> float:

@@ -46,15 +46,22 @@ def kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> tuple[n
     return make_pose(R, t), rms
 
 
-def retarget(track3d: Track3D, object_kp: np.ndarray, grasp: Grasp) -> Trajectory:
+def retarget(track3d: Track3D, object_kp: np.ndarray, grasp: Grasp, *, smooth_sigma: float = 1.5,
+             residual_scale: float = 0.005) -> Trajectory:
     """xi0_t = T_world_obj[t] @ T_world_grasp, with T_world_obj[t] the rigid fit frame 0 -> frame t.
 
     Each frame uses the object's keypoints valid both at frame 0 and at frame t. A frame with fewer
     than 3 such points (or collinear ones) holds the previous frame's pose and records an infinite
     fit residual, so that the UI and the failure-mode analysis can flag it.
 
+    The per-frame fits are then smoothed over time (`smooth_poses`): a few keypoints a few
+    centimetres apart with millimetres of depth noise give rotations that jitter by tens of degrees
+    from frame to frame, and the executed object would take that jitter with it.
+
     Args:
         track3d: lifted keypoints (T, K, 3) with validity (T, K).
+        smooth_sigma: Gaussian window of the smoothing, frames (0 = none).
+        residual_scale: metres; a frame's weight in the smoothing is exp(-(residual/scale)^2).
         object_kp: (K,) bool, the keypoints on the grasped object.
         grasp: the grasp at t = 0.
 
@@ -98,6 +105,8 @@ def retarget(track3d: Track3D, object_kp: np.ndarray, grasp: Grasp) -> Trajector
     if base.sum() < MIN_POINTS:
         residual[0] = np.inf
     _bridge_gaps(T_world_obj, np.isfinite(residual))
+    if smooth_sigma > 0:
+        T_world_obj = smooth_poses(T_world_obj, residual, smooth_sigma, residual_scale)
     return Trajectory(
         T_world_ee=T_world_obj @ T_world_grasp,
         T_world_obj=T_world_obj,
@@ -121,3 +130,23 @@ def _bridge_gaps(T_world_obj: np.ndarray, good: np.ndarray) -> None:
         for t in range(a + 1, b):
             u = (t - a) / (b - a)
             T_world_obj[t] = make_pose(rotvec_to_matrix(u * dr) @ Ta[:3, :3], (1 - u) * Ta[:3, 3] + u * Tb[:3, 3])
+
+
+def smooth_poses(T_world_obj: np.ndarray, residual: np.ndarray, sigma: float, scale: float) -> np.ndarray:
+    """Gaussian-weighted average of nearby poses (rotations by their chordal mean), frames with a
+    poor rigid fit counting less; frame 0 stays the identity."""
+    from scipy.spatial.transform import Rotation
+
+    T = T_world_obj.shape[0]
+    r = np.where(np.isfinite(residual), residual, 10.0 * scale)
+    w_fit = np.exp(-((r / scale) ** 2)) + 1e-6
+    half = int(np.ceil(3 * sigma))
+    rots = Rotation.from_matrix(T_world_obj[:, :3, :3])
+    out = T_world_obj.copy()
+    for t in range(1, T):
+        lo, hi = max(t - half, 0), min(t + half + 1, T)
+        w = np.exp(-0.5 * ((np.arange(lo, hi) - t) / sigma) ** 2) * w_fit[lo:hi]
+        w = w / w.sum()
+        out[t, :3, :3] = rots[lo:hi].mean(weights=w).as_matrix()
+        out[t, :3, 3] = w @ T_world_obj[lo:hi, :3, 3]
+    return out

@@ -298,25 +298,27 @@ class LucasKanadeTracker:
         global context, in the small): the best masked colour match of the instance's frame-0 patch,
         at a few scales, predicts each point; LK from frame 0 confirms it point by point."""
         cfg = self.config
-        img = np.ascontiguousarray(frame).astype(np.float32)
+        # The search runs at half resolution (a sixteenth of the work); LK refines every point.
+        full = np.ascontiguousarray(frame).astype(np.float32)
+        img = cv2.resize(full, (full.shape[1] // 2, full.shape[0] // 2), interpolation=cv2.INTER_AREA)
         H, W = img.shape[:2]
         for iid, idx, tpl, msk, origin in templates:
             if visible[t, idx].sum() >= max(cfg.redetect_min_points, 0.25 * idx.size):
                 continue
             best = (-np.inf, None, None)
             for sc in cfg.redetect_scales:
-                th, tw = int(round(tpl.shape[0] * sc)), int(round(tpl.shape[1] * sc))
-                if th < 6 or tw < 6 or th >= H or tw >= W:
+                th, tw = int(round(tpl.shape[0] * sc / 2)), int(round(tpl.shape[1] * sc / 2))
+                if th < 4 or tw < 4 or th >= H or tw >= W:
                     continue
                 ts = cv2.resize(tpl, (tw, th), interpolation=cv2.INTER_LINEAR)
                 ms = (cv2.resize(msk, (tw, th), interpolation=cv2.INTER_NEAREST) > 0.5).astype(np.float32)
-                if ms.sum() < 32:
+                if ms.sum() < 8:
                     continue
                 r = cv2.matchTemplate(img, ts, cv2.TM_CCOEFF_NORMED, mask=np.dstack([ms] * 3))
                 r = np.where(np.isfinite(r), r, -1.0)
                 _, v, _, loc = cv2.minMaxLoc(r)
                 if v > best[0]:
-                    best = (v, sc, np.array(loc, dtype=np.float64))
+                    best = (v, sc, 2.0 * np.array(loc, dtype=np.float64))
             score, sc, loc = best
             if sc is None or score < cfg.redetect_score:
                 continue

@@ -67,7 +67,7 @@ def test_retarget_recovers_rigid_motion_exactly_and_under_noise():
     motion = _motion(T, rng)
     xyz = np.stack([np.concatenate([transform_points(M, obj0), other]) for M in motion])
     obj = np.array([True] * 5 + [False] * 2)
-    traj = retarget(_track(xyz), obj, _grasp())
+    traj = retarget(_track(xyz), obj, _grasp(), smooth_sigma=0)
     np.testing.assert_allclose(traj.T_world_obj, motion, atol=1e-9)
     np.testing.assert_allclose(traj.T_world_ee, motion @ _grasp().T_world_grasp, atol=1e-9)
     np.testing.assert_allclose(traj.T_world_obj[0], np.eye(4))
@@ -75,7 +75,7 @@ def test_retarget_recovers_rigid_motion_exactly_and_under_noise():
     assert traj.fit_residual.max() < 1e-9
 
     noisy = xyz + rng.normal(size=xyz.shape) * 0.001
-    traj = retarget(_track(noisy), obj, _grasp())
+    traj = retarget(_track(noisy), obj, _grasp(), smooth_sigma=0)
     # compare where the fit puts the object's points (a pose's translation alone mixes in the
     # rotation error times the distance to the world origin)
     moved = np.stack([transform_points(M, obj0) for M in traj.T_world_obj])
@@ -90,7 +90,7 @@ def test_residual_grows_under_deformation():
     obj0 = np.array([0.4, 0.0, 0.03]) + rng.normal(size=(6, 3)) * 0.02
     stretch = np.linspace(1.0, 1.5, T)
     xyz = np.stack([(obj0 - obj0.mean(0)) * [s, 1, 1] + obj0.mean(0) for s in stretch])
-    traj = retarget(_track(xyz), np.ones(6, bool), _grasp())
+    traj = retarget(_track(xyz), np.ones(6, bool), _grasp(), smooth_sigma=0)
     assert np.all(np.diff(traj.fit_residual) > 0)
     assert traj.fit_residual[-1] > 0.003
 
@@ -103,7 +103,7 @@ def test_too_few_valid_points_bridge_the_gap():
     xyz = np.stack([transform_points(M, obj0) for M in motion])
     valid = np.ones((T, 4), bool)
     valid[3, :2] = False  # only 2 valid points at frame 3
-    traj = retarget(_track(xyz, valid), np.ones(4, bool), _grasp())
+    traj = retarget(_track(xyz, valid), np.ones(4, bool), _grasp(), smooth_sigma=0)
     # Frame 3 is interpolated between the fits of frames 2 and 4, and flagged.
     np.testing.assert_allclose(traj.T_world_obj[3][:3, 3], 0.5 * (motion[2][:3, 3] + motion[4][:3, 3]), atol=1e-9)
     assert np.isinf(traj.fit_residual[3])
@@ -111,9 +111,28 @@ def test_too_few_valid_points_bridge_the_gap():
     valid_end = valid.copy()
     valid_end[3, :] = True
     valid_end[5, :2] = False
-    traj_end = retarget(_track(xyz, valid_end), np.ones(4, bool), _grasp())
+    traj_end = retarget(_track(xyz, valid_end), np.ones(4, bool), _grasp(), smooth_sigma=0)
     np.testing.assert_allclose(traj_end.T_world_obj[5], traj_end.T_world_obj[4])
     assert np.isfinite(traj.fit_residual[[0, 1, 2, 4, 5]]).all()
     np.testing.assert_allclose(traj.T_world_obj[4], motion[4], atol=1e-9)
     with pytest.raises(ValueError, match="object_kp"):
-        retarget(_track(xyz, valid), np.ones(3, bool), _grasp())
+        retarget(_track(xyz, valid), np.ones(3, bool), _grasp(), smooth_sigma=0)
+
+
+def test_smoothing_removes_rotation_jitter_from_noisy_few_points():
+    rng = np.random.default_rng(11)
+    T = 30
+    obj0 = rng.normal(size=(5, 3)) * 0.015  # a small object: 1.5 cm spread
+    # A smooth motion (as scripted object motion is): 2 deg and 5 mm per frame.
+    motion = np.stack([make_pose(rotvec_to_matrix(np.array([0.0, 0.3, 1.0]) * np.radians(2.0) * t / 1.044),
+                                 np.array([0.005, 0.002, 0.001]) * t) for t in range(T)])
+    xyz = np.stack([transform_points(M, obj0) for M in motion]) + rng.normal(scale=0.002, size=(T, 5, 3))
+
+    def rot_err(traj):
+        d = [traj.T_world_obj[t][:3, :3] @ motion[t][:3, :3].T for t in range(T)]
+        return np.degrees(np.mean([np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)) for R in d]))
+
+    raw = retarget(_track(xyz), np.ones(5, bool), _grasp(), smooth_sigma=0)
+    smooth = retarget(_track(xyz), np.ones(5, bool), _grasp())
+    assert rot_err(smooth) < 0.7 * rot_err(raw)
+    np.testing.assert_allclose(smooth.T_world_obj[0], np.eye(4))
