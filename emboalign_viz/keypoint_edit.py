@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 
 from pipeline.depth import backproject
-from pipeline.keypoints import annotate_keypoints
+from pipeline.keypoints import annotate_keypoints, robust_depth
 from pipeline.types import Keypoints, Observation
 
 EDIT_BACKEND = "user-edit"
@@ -33,18 +33,7 @@ class KeypointEditError(ValueError):
 
 def depth_on_mask(obs: Observation, u: float, v: float, instance_id: int, window: int = DEPTH_WINDOW) -> float:
     """Median valid depth (m) of mask `instance_id` in a window around (u, v), widened up to 4x; nan if none."""
-    depth = np.asarray(obs.depth)
-    mask = np.asarray(obs.instance_masks) == int(instance_id)
-    H, W = depth.shape
-    ui, vi = int(round(u)), int(round(v))
-    for scale in (1, 2, 4):
-        r = (window // 2) * scale + (scale - 1)
-        sl = (slice(max(vi - r, 0), min(vi + r + 1, H)), slice(max(ui - r, 0), min(ui + r + 1, W)))
-        d = depth[sl]
-        good = mask[sl] & np.isfinite(d) & (d > 0)
-        if good.any():
-            return float(np.median(d[good]))
-    return float("nan")
+    return robust_depth(np.asarray(obs.depth), np.asarray(obs.instance_masks) == int(instance_id), u, v, window)
 
 
 def instance_at(obs: Observation, u: float, v: float) -> int:

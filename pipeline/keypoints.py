@@ -75,7 +75,7 @@ def propose_keypoints(
             if all(np.hypot(u - ku, v - kv) >= config.min_separation_px for ku, kv, _ in kept):
                 kept.append((u, v, kind))
         for rank, (u, v, kind) in enumerate(kept):
-            z = _robust_depth(depth, mask, u, v, config.depth_window)
+            z = robust_depth(depth, mask, u, v, config.depth_window)
             if np.isfinite(z):
                 cands.append((rank, iid, u, v, kind, z))
         ctx.progress((n + 1) / max(len(ids), 1), f"keypoints: mask {n + 1}/{len(ids)}")
@@ -146,7 +146,7 @@ def _extrema(mask: np.ndarray) -> list[tuple[float, float]]:
     return out
 
 
-def _robust_depth(depth: np.ndarray, mask: np.ndarray, u: float, v: float, window: int) -> float:
+def robust_depth(depth: np.ndarray, mask: np.ndarray, u: float, v: float, window: int) -> float:
     """Median of valid depth on `mask` in a window around (u, v); widened up to 4x if empty."""
     H, W = depth.shape
     ui, vi = int(round(u)), int(round(v))

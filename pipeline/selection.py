@@ -17,21 +17,27 @@ from pipeline.types import Decision, Diagnostics, Plausibility, RolloutCost, Sel
 LiftAndCost = Callable[[int], RolloutCost]
 
 
-def compress_timesteps(timesteps: tuple[int, ...] | list[int] | np.ndarray) -> str:
-    """(3, 5, 6, 7, 31) -> "t=3, 5-7, 31"; "" when empty."""
+def format_runs(timesteps, dash: str = "-", empty: str = "") -> str:
+    """(3, 5, 6, 7, 31) -> "3, 5-7, 31" (runs of consecutive integers joined by `dash`)."""
     ts = sorted({int(t) for t in timesteps})
     if not ts:
-        return ""
+        return empty
     runs: list[str] = []
     start = prev = ts[0]
     for t in ts[1:] + [None]:  # type: ignore[list-item]
         if t is not None and t == prev + 1:
             prev = t
             continue
-        runs.append(f"{start}" if start == prev else f"{start}-{prev}")
+        runs.append(f"{start}" if start == prev else f"{start}{dash}{prev}")
         if t is not None:
             start = prev = t
-    return "t=" + ", ".join(runs)
+    return ", ".join(runs)
+
+
+def compress_timesteps(timesteps: tuple[int, ...] | list[int] | np.ndarray) -> str:
+    """(3, 5, 6, 7, 31) -> "t=3, 5-7, 31"; "" when empty."""
+    runs = format_runs(timesteps)
+    return "t=" + runs if runs else ""
 
 
 def _is_error(cost: RolloutCost) -> bool:

@@ -13,6 +13,7 @@ import numpy as np
 import viser
 
 from pipeline.geometry import matrix_to_quat_wxyz
+from pipeline.selection import format_runs
 from pipeline.types import OptimizeResult, Trajectory
 
 from emboalign_viz.app_state import AppState
@@ -65,16 +66,8 @@ def violations_markdown(res: OptimizeResult, k: int, values: np.ndarray | None, 
     return "\n".join(lines)
 
 
-def _ranges(ts: list[int]) -> str:
-    out, start, prev = [], ts[0], ts[0]
-    for t in ts[1:] + [None]:
-        if t is not None and t == prev + 1:
-            prev = t
-            continue
-        out.append(f"{start}" if start == prev else f"{start}–{prev}")
-        if t is not None:
-            start = prev = t
-    return ", ".join(out)
+def _ranges(ts) -> str:
+    return format_runs(ts, dash="–", empty="–")
 
 
 class OptimizerPanel:

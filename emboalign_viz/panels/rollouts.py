@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import viser
 
+from pipeline.selection import format_runs
 from pipeline.types import Grasp, RolloutCost, Track2D, Track3D
 
 from emboalign_viz.app_state import AppState
@@ -178,19 +179,8 @@ def decision_markdown(row: RolloutRow | None, cost: RolloutCost | None) -> str:
     return "\n".join(lines)
 
 
-def _ranges(ts: tuple[int, ...]) -> str:
-    if not ts:
-        return "–"
-    ts = sorted(ts)
-    out, start, prev = [], ts[0], ts[0]
-    for t in ts[1:] + [None]:
-        if t is not None and t == prev + 1:
-            prev = t
-            continue
-        out.append(f"{start}" if start == prev else f"{start}–{prev}")
-        if t is not None:
-            start = prev = t
-    return ", ".join(out)
+def _ranges(ts) -> str:
+    return format_runs(ts, dash="–", empty="–")
 
 
 def evidence_markdown(track2d: Track2D | None, track3d: Track3D | None, diag, rigid: np.ndarray | None,
