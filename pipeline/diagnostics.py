@@ -22,7 +22,7 @@ class DiagnosticsConfig:
     """How the first-frame error and the camera motion are measured."""
 
     blur_sigma: float = 1.0  # Gaussian blur before the first-frame difference (codec noise), pixels
-    max_features: int = 200  # background corners tracked for camera motion
+    max_features: int = 80  # background corners tracked for camera motion
     min_distance_px: int = 8  # between those corners
     object_margin_px: int = 8  # corners closer than this to an object mask are not used
     ransac_px: float = 1.0  # RANSAC inlier threshold of the similarity fit
