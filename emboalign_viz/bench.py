@@ -144,7 +144,7 @@ def format_bench_tasks(result: dict[str, Any]) -> str:
 def bench_optimize_cli(T: int = 48) -> dict[str, Any]:
     """Eq. 6 through the real constraint sandbox, ours against SciPy SLSQP with finite differences."""
     from pipeline.constraints import Sandbox
-    from pipeline.optimize import bench_optimize
+    from pipeline.optimize_bench import bench_optimize
 
     with Sandbox() as sb:
         return bench_optimize(T=T, evaluator_factory=lambda program, grasped: sb.evaluator(program, grasped))

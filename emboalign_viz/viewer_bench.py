@@ -135,7 +135,6 @@ def bench_viewer(n_rollouts: int = 16, n_frames: int = 48, *, repeats: int = 5, 
         store: where the bench session goes (a temporary folder by default).
         out: where the lines go: stdout by default (None); False prints nothing.
     """
-    from dataclasses import replace
 
     import viser
     from playwright.sync_api import sync_playwright

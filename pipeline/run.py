@@ -15,7 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -593,8 +593,6 @@ class Trial:
         return g, g.backend, f"{g.object_name}: width {g.width * 1000:.1f} mm, quality {g.quality:.2f}"
 
     def _stage_retarget(self, ctx):
-        from pipeline.retarget import retarget
-
         i = self.accepted_rollout()
         if i is None:
             raise NoRolloutAccepted("no rollout accepted")
