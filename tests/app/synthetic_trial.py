@@ -97,3 +97,11 @@ def wait_for(predicate, timeout: float = 10.0) -> bool:
             return True
         time.sleep(0.01)
     return False
+
+
+def open_page(ctx, url: str):
+    """A new page of a Playwright browser context at `url`, once the app's GUI has loaded."""
+    page = ctx.new_page()
+    page.goto(url)
+    page.get_by_role("button", name="Next step").first.wait_for(timeout=20_000)
+    return page

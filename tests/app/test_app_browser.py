@@ -8,21 +8,16 @@ import pytest
 
 from pipeline.types import STAGES
 from tests.app.synthetic_trial import wait_for
+from tests.app.synthetic_trial import open_page
+
 
 pytestmark = pytest.mark.browser
-
-
-def _open_page(ctx, url: str):
-    page = ctx.new_page()
-    page.goto(url)
-    page.get_by_role("button", name="Next step").first.wait_for(timeout=20_000)
-    return page
 
 
 def test_press_next_step_through_every_stage(make_app, browser_context_factory, artifacts):
     app = make_app()
     ctx = browser_context_factory()
-    page = _open_page(ctx, app.url)
+    page = open_page(ctx, app.url)
     assert wait_for(lambda: len(app.views) == 1, 10)
     view = next(iter(app.views.values()))
     page.screenshot(path=str(artifacts / "app-start.png"))
@@ -49,8 +44,8 @@ def test_two_pages_keep_their_own_frame(make_app, browser_context_factory, artif
     app.state.submit("all")
     assert app.state.wait_idle(30)
     ctx = browser_context_factory()
-    p1 = _open_page(ctx, app.url)
-    p2 = _open_page(ctx, app.url)
+    p1 = open_page(ctx, app.url)
+    p2 = open_page(ctx, app.url)
     assert wait_for(lambda: len(app.views) == 2, 10)
     v1, v2 = list(app.views.values())
     v1.time.set_frame(2)
@@ -73,7 +68,7 @@ def test_real_demo_page(tmp_path, server, browser_context_factory, artifacts):
     app = serve(state, server, url=f"http://127.0.0.1:{server.get_port()}")
     try:
         ctx = browser_context_factory()
-        page = _open_page(ctx, app.url)
+        page = open_page(ctx, app.url)
         page.get_by_role("button", name="Run all").first.click()
         assert wait_for(lambda: state.busy, 5) or state.trial.next_stage() is None
         assert state.wait_idle(120)

@@ -8,15 +8,10 @@ import pytest
 
 from emboalign_viz.annotations import AnnotationStore
 from tests.app.synthetic_trial import wait_for
+from tests.app.synthetic_trial import open_page
+
 
 pytestmark = pytest.mark.browser
-
-
-def _open_page(ctx, url: str):
-    page = ctx.new_page()
-    page.goto(url)
-    page.get_by_role("button", name="Next step").first.wait_for(timeout=20_000)
-    return page
 
 
 def _open_tab(page, name: str) -> None:
@@ -39,7 +34,7 @@ def test_label_survives_a_reload_and_two_pages_share_it(make_app, browser_contex
     assert app.state.wait_idle(30)
     sid = app.state.session.session_id
     ctx = browser_context_factory()
-    p1 = _open_page(ctx, app.url)
+    p1 = open_page(ctx, app.url)
     assert wait_for(lambda: len(app.views) == 1, 10)
     v1 = next(iter(app.views.values()))
     v1.select_rollout(0)
@@ -64,7 +59,7 @@ def test_label_survives_a_reload_and_two_pages_share_it(make_app, browser_contex
     p1.get_by_text("the lid sinks into the table").first.wait_for(timeout=5_000)
 
     # A second page at once: the same session and labels, its own selection and frame.
-    p2 = _open_page(ctx, app.url)
+    p2 = open_page(ctx, app.url)
     assert wait_for(lambda: len(app.views) == 2, 10)
     v1, v2 = sorted(app.views.values(), key=lambda v: v.client_id)
     v1.time.set_frame(4)

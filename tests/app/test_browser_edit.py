@@ -17,15 +17,10 @@ from pipeline.config import PipelineConfig
 from emboalign_viz.program_edits import ProgramEdit
 from tests.app.synthetic_trial import wait_for
 from tests.app.test_constraints_panel import rejecting_constraint
+from tests.app.synthetic_trial import open_page
+
 
 pytestmark = pytest.mark.browser
-
-
-def _open_page(ctx, url: str):
-    page = ctx.new_page()
-    page.goto(url)
-    page.get_by_role("button", name="Next step").first.wait_for(timeout=20_000)
-    return page
 
 
 def _visible(page, text: str):
@@ -56,7 +51,7 @@ def test_apply_an_edit_in_the_page_that_rejects_the_accepted_rollout(tmp_path, s
         extra, _ = rejecting_constraint(state, first, eps)
 
         ctx = browser_context_factory()
-        page = _open_page(ctx, app.url)
+        page = open_page(ctx, app.url)
         assert wait_for(lambda: len(app.views) == 1, 10)
         page.get_by_role("tab", name="Constraints").click()
         _visible(page, f"accepted: rollout {first}").wait_for(timeout=10_000)
@@ -84,7 +79,7 @@ def test_move_the_optimizer_slider_in_the_page(make_app, browser_context_factory
     app.state.submit("all")
     assert app.state.wait_idle(30)
     ctx = browser_context_factory()
-    page = _open_page(ctx, app.url)
+    page = open_page(ctx, app.url)
     assert wait_for(lambda: len(app.views) == 1, 10)
     view = next(iter(app.views.values()))
     last = len(app.state.output("optimize").trace.objective) - 1
