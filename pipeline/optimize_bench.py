@@ -232,6 +232,9 @@ def bench_optimize(
             return evaluator_factory(program, problem["grasped"])
 
     args = (problem["xi0"], problem["keypoints"], problem["grasped"])
+    # One call outside the timing: a sandboxed evaluator compiles and checks the program on its
+    # first call, a one-time cost that would otherwise fall on whichever solver runs first.
+    factory()(problem["xi0"].T_world_ee[:1, :3, 3], np.asarray(problem["keypoints"])[None])
     ours_t, base_t = np.inf, np.inf
     for _ in range(max(1, repeats)):
         ev = CountingEvaluator(factory(), latency_s)
