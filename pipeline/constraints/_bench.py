@@ -116,18 +116,23 @@ def bench_rescore(n: int = 32, t: int = 48, repeats: int = 5, k: int = 12) -> di
     with Sandbox(SandboxConfig()) as sb:
         inputs = sb.put_inputs(ee, kp, key="bench-rollouts")  # once, when the rollouts are lifted
         sb.rescore(parse_program(_source(-1), metadata=BENCH_METADATA), inputs, grasped)  # worker warm
-        for r in range(repeats):
-            checks = []
-            # An edit: new version, resident rollouts.
-            src = _source(r)
-            version += 1
+
+        def timed_resident_edit(src: str, version: int, into: list) -> tuple:
+            """Parse an edited program and re-score the resident rollouts; time it into `into`."""
             t0 = time.perf_counter()
             program = parse_program(src, version=version, parent_version=version - 1, origin="edit", metadata=BENCH_METADATA)
             rs = sb.rescore(program, inputs, grasped)
             values = rs.result.values.reshape(n, t, -1)
             costs = [c.total for c in rs.costs]
-            times.append(time.perf_counter() - t0)
-            checks.append((src, program, rs.result, values, costs))
+            into.append(time.perf_counter() - t0)
+            return (src, program, rs.result, values, costs)
+
+        for r in range(repeats):
+            checks = []
+            # An edit: new version, resident rollouts.
+            version += 1
+            checks.append(timed_resident_edit(_source(r), version, times))
+            program = checks[-1][1]
             # The same version again.
             t0 = time.perf_counter()
             sb.rescore(program, inputs, grasped)
@@ -143,15 +148,8 @@ def bench_rescore(n: int = 32, t: int = 48, repeats: int = 5, k: int = 12) -> di
             array_times.append(time.perf_counter() - t0)
             checks.append((src, program, res, values, costs))
             # An edit inside a def's body.
-            src = _body_edit_source(r)
             version += 1
-            t0 = time.perf_counter()
-            program = parse_program(src, version=version, parent_version=version - 1, origin="edit", metadata=BENCH_METADATA)
-            rs = sb.rescore(program, inputs, grasped)
-            values = rs.result.values.reshape(n, t, -1)
-            costs = [c.total for c in rs.costs]
-            body_times.append(time.perf_counter() - t0)
-            checks.append((src, program, rs.result, values, costs))
+            checks.append(timed_resident_edit(_body_edit_source(r), version, body_times))
             # The baseline, on the first edit's program.
             src0, program0 = checks[0][0], checks[0][1]
             t0 = time.perf_counter()
