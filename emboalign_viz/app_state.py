@@ -13,7 +13,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 from pipeline.context import StageContext
@@ -330,6 +330,11 @@ class AppState:
         with self._lock:
             self._cancel = threading.Event()
         result = apply_edit(self.trial, edit, self._run_one)
+        if self.session is not None and self.trial.config.to_dict() != self.session.manifest.get("config"):
+            try:  # eps / lambda edits persist, so a reopened session and the report see the same parameters
+                self.session.set_config(self.trial.config)
+            except Exception as e:
+                self.last_error = f"saving the edited parameters failed: {type(e).__name__}: {e}"
         with self._lock:
             self.edit_results.append(result)
         self._notify("program")
@@ -443,6 +448,7 @@ def trial_from_session(session, *, sandbox: Any = None) -> Trial:
         except ImportError:
             trial.sim_private = None
 
+    stale = stale_in_session(session)
     done_so_far = True
     for stage in STAGES:
         latest = session.latest_record(stage)
@@ -473,6 +479,46 @@ def trial_from_session(session, *, sandbox: Any = None) -> Trial:
         if stage == "constraints":
             programs = [output if r.version == done.version else session.load_output(stage, r.version)
                         for r in session.records("constraints") if r.state == "done"]
-        trial.restore(stage, output, backend=done.backend, version=done.version, duration_s=done.duration_s,
-                      note=(done.note + "; " if done.note else "") + "loaded from the session", programs=programs)
+        rec = trial.restore(stage, output, backend=done.backend, version=done.version, duration_s=done.duration_s,
+                            note=(done.note + "; " if done.note else "") + "loaded from the session", programs=programs)
+        if stage in stale:
+            # Keep the output (it is what was computed) but show it as stale: its inputs changed after it ran.
+            trial.records[stage] = replace(rec, fingerprint="stale:" + (done.inputs or ""),
+                                           note=rec.note + "; " + stale[stage])
     return trial
+
+
+def stale_in_session(session) -> dict[str, str]:
+    """Stages whose newest done output was computed from upstream outputs that have since changed.
+
+    Uses only what the session stored: each record keeps the fingerprint of its inputs, which hashes
+    the stage's parameters and the fingerprints of its upstream stages at the time it ran. A stage is
+    stale when that hash, recomputed over its upstream stages' newest done records, differs, or when an
+    upstream stage is stale. Returns {stage: why}. Records without a stored fingerprint are not judged.
+    """
+    from pipeline.run import UPSTREAM, _fingerprint
+
+    done = {s: session.latest_record(s, "done") for s in STAGES}
+    out: dict[str, str] = {}
+    for stage in STAGES:
+        rec = done[stage]
+        if rec is None or not rec.inputs:
+            continue
+        ups = UPSTREAM[stage]
+        bad_up = [u for u in ups if u in out]
+        if bad_up:
+            out[stage] = f"stale: upstream {bad_up[0]} is stale"
+            continue
+        if any(done[u] is None or not done[u].inputs for u in ups):
+            continue
+        payload: dict = {u: done[u].inputs for u in ups}
+        if stage == "constraints":  # its fingerprint also hashes the program's own version
+            try:
+                payload["program_version"] = session.load_output("constraints", rec.version).version
+            except Exception:
+                continue
+        expected = _fingerprint({"stage": stage, "params": dict(rec.params), "up": payload})
+        if expected != rec.inputs:
+            changed = [u for u in ups if done[u].started > rec.started] or list(ups)
+            out[stage] = (f"stale: {changed[0]} changed (version {done[changed[0]].version}) after this ran")
+    return out

@@ -102,6 +102,7 @@ MANIFEST_SCHEMA: dict[str, Any] = {
         "task": {"type": ["string", "null"]},
         "tags": {"type": "array", "items": {"type": "string"}},
         "config": {"type": "object"},
+        "config_initial": {"type": "object"},
         "camera_framed": {"type": "boolean"},
         "stages": {
             "type": "object",

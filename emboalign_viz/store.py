@@ -246,6 +246,12 @@ class Session:
         except (TypeError, ValueError) as e:
             raise SessionError(str(self.path / MANIFEST), "config", str(e)) from None
 
+    def set_config(self, config: PipelineConfig) -> None:
+        """Store edited parameters (eps, lambda, ...) as the session's config; the first one is kept too."""
+        self.manifest.setdefault("config_initial", self.manifest["config"])
+        self.manifest["config"] = config.to_dict()
+        self._write_manifest()
+
     def _write_manifest(self) -> None:
         atomic_write_json(self.path / MANIFEST, self.manifest)
 

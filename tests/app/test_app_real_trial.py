@@ -65,3 +65,43 @@ def test_open_a_headless_run_shows_what_ran(tmp_path):
         assert trial.state("observation") == "done"
     finally:
         trial.close()
+
+
+def test_reopen_after_an_upstream_edit_shows_downstream_stale(tmp_path):
+    """A keypoint edit stored after the later stages ran makes them stale when the session reopens."""
+    from emboalign_viz.app_state import AppState, stale_in_session
+    from emboalign_viz.keypoint_edit import swap_keypoints
+    from emboalign_viz.runner import run_headless
+    from emboalign_viz.store import Session
+
+    summary = run_headless(PipelineConfig(**SMALL), store=tmp_path, rerun=False)
+    session = Session.load(summary["session"])
+    assert stale_in_session(session) == {}  # a fresh run: nothing is stale
+    ran = [s for s in STAGES if session.latest_record(s, "done") is not None]
+    assert "tracking" in ran
+
+    trial = trial_from_session(session)
+    state = AppState(trial, session)
+    try:
+        kp = trial.outputs["keypoints"]
+        trial.set_keypoints(swap_keypoints(trial.outputs["observation"], kp, 0, 1), note="swap 0 and 1")
+    finally:
+        state.close()
+
+    reopened = Session.load(summary["session"])
+    assert reopened.latest_record("keypoints", "done").version == 2
+    stale = stale_in_session(reopened)
+    assert "tracking" in stale and "keypoints" in stale["tracking"]
+    assert "constraints" in stale and "selection" in stale  # written for the old keypoints
+    assert "observation" not in stale and "keypoints" not in stale and "rollouts" not in stale
+    trial2 = trial_from_session(reopened)
+    try:
+        assert trial2.state("observation") == "done"
+        assert trial2.state("keypoints") == "done"
+        assert trial2.state("rollouts") == "done"  # rollouts do not read keypoints
+        for s in ran:
+            if s in stale:
+                assert trial2.state(s) == "stale", s
+        assert trial2.next_stage() in stale
+    finally:
+        trial2.close()

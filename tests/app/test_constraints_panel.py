@@ -169,6 +169,21 @@ def test_eps_and_lambda_are_applied_like_the_program(make_app):
     assert res.config_changes == {"eps": (before.eps, 0.05), "lam": (before.optimize.lam, 2.5)}
     assert "selection" in res.reran and "optimize" in res.reran
     assert "eps **0.05**" in view.constraints.header.content
+    # The edit persists: the session's config (what a reopen and `report` read) follows the trial's,
+    # so the annotate panel and the report judge a label "outdated" against the same parameters.
+    from emboalign_viz.annotations import annotation_context
+    from emboalign_viz.panels.annotate import label_context
+    from emboalign_viz.store import Session
+
+    reloaded = Session.load(app.state.session.path)
+    assert reloaded.config.eps == 0.05 and reloaded.config.optimize.lam == 2.5
+    assert reloaded.manifest["config_initial"]["eps"] == before.eps
+    from emboalign_viz.annotations import Annotation, AnnotationStore
+
+    version, params = label_context(app.state)
+    label = Annotation(app.state.session.session_id, "me", "failure", "other", constraint_version=version, params=params)
+    assert not AnnotationStore.is_outdated(label, *annotation_context(reloaded))  # the report agrees
+    assert AnnotationStore.is_outdated(label, version, before)  # and a label under the old eps is outdated
 
 
 def test_two_browsers_apply_at_once_both_versions_kept_last_active(make_app):
