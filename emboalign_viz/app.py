@@ -71,7 +71,8 @@ class ClientView:
         with self.side_panel.add_tab("Rollouts", viser.Icon.MOVIE):
             self.rollouts = RolloutsPanel(gui, self.state, client_id, on_select=self.select_rollout)
         with self.side_panel.add_tab("Keypoints", viser.Icon.POINT):
-            self.keypoints = KeypointsPanel(gui, self.state, self.notify)
+            self.keypoints = KeypointsPanel(gui, self.state, self.notify, scene=target.scene,
+                                            prefix=f"/client{client_id}")
         with self.side_panel.add_tab("Annotate", viser.Icon.TAG):
             self.annotate = AnnotatePanel(gui, self.state, client_id, self.notify,
                                           open_session=lambda path: open_in_app(self.app, path))

@@ -1,7 +1,8 @@
 """The keypoints panel: the numbered image the VLM saw, crowded labels flagged, and keypoint edits.
 
-Move, add, delete and renumber keypoints with number inputs (viser 1.1.1 reports no clicks on a GUI
-image, so a pixel is typed, and previewed on the image as a yellow cross). Each edit runs on the
+Move, add, delete and renumber keypoints. viser 1.1.1 reports no clicks on a GUI image, so a pixel is
+picked by clicking the same image shown in the 3D view on the camera's image plane ("Pick in the 3D
+view", `emboalign_viz.image_pick`), or typed; either way it is previewed as a yellow cross. Each edit runs on the
 app's worker thread (never beside a running stage) through `Trial.set_keypoints`: a new version,
 stored in the session, and everything that reads keypoints goes stale in the stage bar.
 """
@@ -18,6 +19,7 @@ from pipeline.types import STAGE_TITLES, STAGES, Keypoints, Observation
 
 from emboalign_viz import keypoint_edit as ke
 from emboalign_viz.app_state import AppState
+from emboalign_viz.image_pick import ImagePlane, camera_image_plane, pixel_from_ray
 
 SCALE = 2  # the image is shown upscaled so that the highlights stay readable
 CROWDED_RGB = (230, 30, 30)
@@ -82,10 +84,19 @@ class KeypointsPanel:
         gui: the GUI API to build in.
         state: the app store.
         notify: shows a short message to this client.
+        scene: this client's scene, where "Pick in the 3D view" shows the clickable image (None: typed only).
+        prefix: this client's subtree in the scene.
     """
 
-    def __init__(self, gui: viser.GuiApi, state: AppState, notify: Callable[[str], None]) -> None:
+    PICK_DEPTH_M = 0.12  # the clickable image sits on the camera's image plane this far in front of it
+
+    def __init__(self, gui: viser.GuiApi, state: AppState, notify: Callable[[str], None],
+                 scene: viser.SceneApi | None = None, prefix: str = "/client") -> None:
         self.state = state
+        self._scene = scene
+        self._pick_name = f"{prefix}/keypoint_pick"
+        self._pick_handle = None
+        self._plane: ImagePlane | None = None
         self._notify_user = notify
         self._kp: Keypoints | None = None
         self._selected: int | None = None
@@ -100,6 +111,9 @@ class KeypointsPanel:
         self.edit_folder = gui.add_folder("Edit keypoints", order=31)
         with self.edit_folder:
             self.pick = gui.add_dropdown("Keypoint", [NONE], initial_value=NONE)
+            self.pick_3d = gui.add_checkbox("Pick in the 3D view", False, disabled=scene is None,
+                                            hint="show the image on the camera's image plane in the scene; "
+                                                 "a click there sets u, v")
             self.u = gui.add_number("u (px)", 0.0, step=0.5)
             self.v = gui.add_number("v (px)", 0.0, step=0.5)
             self.move_button = gui.add_button("Move to u, v", icon=viser.Icon.ARROWS_MOVE)
@@ -115,6 +129,7 @@ class KeypointsPanel:
         with self.versions_folder:
             self.versions = gui.add_markdown("")
         self.pick.on_update(self._picked)
+        self.pick_3d.on_update(lambda _: self._show_pick_image())
         self.u.on_update(lambda _: self._redraw_image())
         self.v.on_update(lambda _: self._redraw_image())
         self.move_button.on_click(lambda _: self.move(self._selected, self.u.value, self.v.value))
@@ -205,6 +220,47 @@ class KeypointsPanel:
         idx = next((k for k in range(self._kp.count) if option_label(self._kp, k) == val), None)
         self.select(idx)
 
+    # ---- picking in the 3D view ---------------------------------------------------------------
+
+    def pick_at(self, ray_origin, ray_direction) -> tuple[float, float] | None:
+        """A click in the 3D view: the pixel the ray hit on the image becomes u, v (None: missed)."""
+        if self._plane is None:
+            return None
+        uv = pixel_from_ray(self._plane, ray_origin, ray_direction)
+        if uv is None:
+            self._say("the click missed the image")
+            return None
+        self.u.value = float(round(uv[0], 1))
+        self.v.value = float(round(uv[1], 1))
+        what = (f"**Move to u, v** moves keypoint {self._selected}, " if self._selected is not None else "")
+        self.message.content = f"picked pixel **({uv[0]:.1f}, {uv[1]:.1f})**: {what}**Add at u, v** adds one there"
+        self._redraw_image()
+        return uv
+
+    def _show_pick_image(self) -> None:
+        obs = self.state.output("observation")
+        if self._pick_handle is not None:
+            self._pick_handle.remove()
+            self._pick_handle = None
+        if self._scene is None or not self.pick_3d.value or self._kp is None or obs is None:
+            self._plane = None
+            return
+        plane = camera_image_plane(obs.camera, self.PICK_DEPTH_M)
+        self._plane = plane
+        from pipeline.geometry import matrix_to_quat_wxyz
+
+        handle = self._scene.add_image(
+            self._pick_name, self._pick_picture(), render_width=plane.render_width,
+            render_height=plane.render_height, format="jpeg",
+            wxyz=tuple(matrix_to_quat_wxyz(plane.T_world_plane[:3, :3])),
+            position=tuple(plane.T_world_plane[:3, 3]), cast_shadow=False, receive_shadow=False)
+        handle.on_click(lambda event: self.pick_at(event.ray_origin, event.ray_direction))
+        self._pick_handle = handle
+
+    def _pick_picture(self) -> np.ndarray:
+        target = (float(self.u.value), float(self.v.value))
+        return keypoint_image(self._kp, self._selected, target, scale=2)
+
     def _say(self, text: str) -> bool:
         self.message.content = f"_{text}_"
         self._notify_user(text)
@@ -244,6 +300,8 @@ class KeypointsPanel:
             self._updating = False
         if self._selected is not None and self._selected >= kp.count:
             self._selected = None
+        if self.pick_3d.value and self._pick_handle is None:
+            self._show_pick_image()
         if not changed:  # another stage ran: keep what this browser typed in u, v
             self._redraw_image()
             return
@@ -262,6 +320,8 @@ class KeypointsPanel:
         if self._selected is not None and np.allclose(target, self._kp.uv[self._selected], atol=0.01):
             target = None
         self.image.image = keypoint_image(self._kp, self._selected, target)
+        if self._pick_handle is not None:
+            self._pick_handle.image = self._pick_picture()
         self.image.label = (f"as the VLM saw it · {len(self._kp.crowded)} crowded pair(s) ringed in red"
                             + (" · yellow cross: u, v" if target is not None else ""))
 
@@ -280,6 +340,8 @@ class KeypointsPanel:
         return "\n".join(lines) + "\n\nEvery version stays in the session folder (`keypoints/vN`)."
 
     def remove(self) -> None:
+        if self._pick_handle is not None:
+            self._pick_handle.remove()
         self.folder.remove()
         self.edit_folder.remove()
         self.versions_folder.remove()

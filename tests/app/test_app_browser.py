@@ -81,3 +81,31 @@ def test_real_demo_page(tmp_path, server, browser_context_factory, artifacts):
     finally:
         app._stop.set()
         state.close()
+
+
+def test_click_on_the_image_in_the_3d_view_picks_the_pixel(make_app, browser_context_factory, artifacts):
+    """A real click in the page's 3D view, on the image shown on the camera's image plane."""
+    import numpy as np
+
+    app = make_app()
+    app.state.submit("all")
+    assert app.state.wait_idle(30)
+    ctx = browser_context_factory()
+    page = open_page(ctx, app.url)
+    assert wait_for(lambda: len(app.views) == 1, 10)
+    view = next(iter(app.views.values()))
+    cam = app.state.trial.outputs["observation"].camera
+    R, eye = cam.T_world_cam[:3, :3], cam.T_world_cam[:3, 3]
+    # Look through the observing camera: the canvas centre is then its optical axis, pixel (cx, cy).
+    view.client.camera.position = tuple(eye)
+    view.client.camera.look_at = tuple(eye + R[:, 2])
+    view.client.camera.up_direction = tuple(-R[:, 1])
+    view.client.camera.fov = float(2 * np.arctan(cam.height / 2 / cam.K[1, 1]))
+    view.keypoints.pick_3d.value = True
+    time.sleep(1.5)  # the image and the camera reach the page
+    box = page.locator("canvas").first.bounding_box()
+    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    panel = view.keypoints
+    assert wait_for(lambda: "picked pixel" in panel.message.content, 10), panel.message.content
+    assert abs(panel.u.value - cam.K[0, 2]) < 2.0 and abs(panel.v.value - cam.K[1, 2]) < 2.0, (panel.u.value, panel.v.value)
+    page.screenshot(path=str(artifacts / "keypoint-pick-3d.png"))

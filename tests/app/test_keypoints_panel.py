@@ -203,3 +203,34 @@ def test_edit_waits_for_a_running_stage(make_app):
     click(view.keypoints.move_button)
     assert state.wait_idle(10)
     assert np.allclose(state.trial.outputs["keypoints"].uv[0], (15, 15))
+
+
+def test_pick_in_the_3d_view_sets_the_pixel_then_moves_the_keypoint(make_app):
+    """The image on the camera's image plane in the scene: a click ray there picks u, v."""
+    app = make_app()
+    view = app.view_for_server()
+    state = app.state
+    click(view.stages.all_button)
+    assert state.wait_idle(30)
+    panel = view.keypoints
+    assert panel._pick_handle is None
+    panel.pick_3d.value = True
+    handle = panel._pick_handle
+    assert handle is not None and handle.name.endswith("/keypoint_pick")
+    obs = state.trial.outputs["observation"]
+    cam = obs.camera
+    # A click seen from the observing camera through pixel (15, 15) (inside the green block's mask).
+    ray = cam.T_world_cam[:3, :3] @ (np.linalg.inv(cam.K) @ np.array([15.0, 15.0, 1.0]))
+    assert panel.pick_at(cam.T_world_cam[:3, 3], ray) == pytest.approx((15.0, 15.0), abs=1e-6)
+    assert (panel.u.value, panel.v.value) == (15.0, 15.0) and "picked pixel **(15.0, 15.0)**" in panel.message.content
+    # A ray that misses the image changes nothing.
+    assert panel.pick_at(cam.T_world_cam[:3, 3], -ray) is None and panel.u.value == 15.0
+    panel.select(2)
+    panel.pick_at(cam.T_world_cam[:3, 3], ray)
+    v0 = state.trial.outputs["keypoints"].version
+    click(panel.move_button)
+    assert state.wait_idle(10)
+    kp = state.trial.outputs["keypoints"]
+    assert kp.version == v0 + 1 and np.allclose(kp.uv[2], (15, 15)) and kp.object_names[2] == "green_block"
+    panel.pick_3d.value = False
+    assert panel._pick_handle is None

@@ -1,0 +1,282 @@
+"""Planning and pre-flight of one trial on the Nova 2 (no networking).
+
+`build_program` turns a grasp and the gripper trajectory xi* into segments (approach, descend, close,
+follow, open, retreat); `plan` solves IK for every waypoint and time-parametrises the joint path at the
+ServoJ period so every streamed step respects the joint and TCP speed limits; `preflight` checks a
+plan before anything is dispatched. A refusal is a failed `Check`, never an exception.
+
+Frames: targets and the point cloud are in the world frame; `T_world_base` places the robot (identity
+when the world frame is the robot base). TCP z is the approach axis. SI units (m, rad, s).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline.geometry import matrix_to_rotvec, rotvec_to_matrix
+from pipeline.robot.model import JOINT_NAMES, Q_MAX, Q_MIN, QD_MAX, IKPath, Nova2Model
+
+SEGMENT_NAMES = ("approach", "descend", "close", "follow", "open", "retreat")
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """Limits and geometry of a trial plan; conservative defaults."""
+
+    approach_height_m: float = 0.10  # pre-grasp sits this far back along the grasp's -z (approach) axis
+    retreat_height_m: float = 0.10  # retreat this far back along the last pose's -z axis
+    joint_speed_frac: float = 0.5  # of QD_MAX
+    tcp_speed_max_m_s: float = 0.25
+    servo_period_s: float = 0.03
+    table_z_m: float = 0.0
+    table_margin_m: float = 0.01
+    workspace_min_m: tuple[float, float, float] = (-0.7, -0.7, 0.0)
+    workspace_max_m: tuple[float, float, float] = (0.7, 0.7, 0.9)
+    max_joint_jump_rad: float = 0.35  # between IK waypoints, before time parametrisation
+    start_tolerance_rad: float = 0.05  # first sample vs the robot's current joints
+    collision_clearance_m: float = 0.01
+    cart_step_m: float = 0.005  # straight lines are densified to steps no longer than this
+    cart_rot_step_rad: float = 0.05  # ... and rotations no larger than this
+    joint_step_rad: float = 0.02  # joint moves are densified to steps no larger than this
+    gripper_dwell_s: float = 0.5  # hold still this long for each gripper action
+    # Gripper box in the TCP frame (the embedded tabletop's parallel gripper, wrist to fingertips).
+    gripper_half_extents_m: tuple[float, float, float] = (0.06, 0.025, 0.086)
+    gripper_center_tcp_m: tuple[float, float, float] = (0.0, 0.0, -0.08)
+
+    @property
+    def joint_speed_limits(self) -> np.ndarray:
+        """(6,) rad/s used by the plan."""
+        return self.joint_speed_frac * QD_MAX
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """One part of a trial. T_world_tcp (N, 4, 4): motion targets; for a gripper action, the pose it acts at."""
+
+    name: str
+    kind: str  # "joint" | "cartesian" | "gripper"
+    T_world_tcp: np.ndarray
+    gripper: int | None = None  # ToolDO(1, value) for kind "gripper"
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """A time-parametrised trial.
+
+    t (K,) s at the servo period; q (K, 6) rad; T_world_tcp (K, 4, 4); segment (K,) index into
+    segment_names; gripper_events ((sample, value), ...) where the ToolDO is sent before the hold;
+    ik the per-waypoint IK report (W waypoints), ik_segment (W,) and ik_T_world_tcp (W, 4, 4) targets.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    T_world_tcp: np.ndarray
+    segment: np.ndarray
+    segment_names: tuple[str, ...]
+    gripper_events: tuple[tuple[int, int], ...]
+    ik: IKPath
+    ik_segment: np.ndarray
+    ik_T_world_tcp: np.ndarray
+    T_world_base: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @property
+    def duration_s(self) -> float:
+        """Time of the last sample."""
+        return float(self.t[-1]) if len(self.t) else 0.0
+
+
+@dataclass(frozen=True)
+class Check:
+    """One pre-flight check. `waypoint` is the first failing sample (the IK waypoint for "ik")."""
+
+    name: str
+    ok: bool
+    detail: str
+    waypoint: int | None = None
+
+
+@dataclass(frozen=True)
+class Preflight:
+    """Every pre-flight check; dispatch only when `ok`."""
+
+    checks: tuple[Check, ...]
+
+    @property
+    def ok(self) -> bool:
+        return all(c.ok for c in self.checks)
+
+    @property
+    def failures(self) -> tuple[Check, ...]:
+        return tuple(c for c in self.checks if not c.ok)
+
+    def by_name(self, name: str) -> Check:
+        """The check called `name`."""
+        for c in self.checks:
+            if c.name == name:
+                return c
+        raise KeyError(f"no pre-flight check named {name!r}; have {[c.name for c in self.checks]}")
+
+
+# Program ------------------------------------------------------------------------------------------
+
+
+def _offset_along_z(T: np.ndarray, dz: float) -> np.ndarray:
+    """T moved by dz along its own z axis."""
+    out = T.copy()
+    out[:3, 3] = T[:3, 3] + dz * T[:3, 2]
+    return out
+
+
+def build_program(T_world_grasp, T_world_ee_traj, config: PlanConfig = PlanConfig()) -> list[Segment]:
+    """The whole trial as segments: approach, descend, close, follow, open, retreat.
+
+    Args:
+        T_world_grasp: (4, 4) grasp TCP pose (z = approach axis).
+        T_world_ee_traj: (T, 4, 4) TCP poses to follow while holding the object (xi*).
+    """
+    T_grasp = np.asarray(T_world_grasp, dtype=np.float64)
+    traj = np.asarray(T_world_ee_traj, dtype=np.float64)
+    if T_grasp.shape != (4, 4):
+        raise ValueError(f"T_world_grasp should have shape (4, 4), got {T_grasp.shape}.")
+    if traj.ndim != 3 or traj.shape[1:] != (4, 4) or len(traj) < 1:
+        raise ValueError(f"T_world_ee_traj should have shape (T, 4, 4) with T >= 1, got {traj.shape}.")
+    T_pre = _offset_along_z(T_grasp, -config.approach_height_m)
+    T_up = _offset_along_z(traj[-1], -config.retreat_height_m)
+    return [
+        Segment("approach", "joint", T_pre[None]),
+        Segment("descend", "cartesian", np.stack([T_pre, T_grasp])),
+        Segment("close", "gripper", T_grasp[None], 1),
+        Segment("follow", "cartesian", traj.copy()),
+        Segment("open", "gripper", traj[-1][None], 0),
+        Segment("retreat", "cartesian", np.stack([traj[-1], T_up])),
+    ]
+
+
+# Plan ---------------------------------------------------------------------------------------------
+
+
+def densify(T_seq: np.ndarray, step_m: float, rot_step_rad: float) -> np.ndarray:
+    """Straight lines (linear position, geodesic rotation) between poses, steps no larger than the limits.
+
+    Returns (M, 4, 4) starting with T_seq[0]; poses closer than 1 um / 1 urad to the previous are dropped.
+    """
+    out = [T_seq[0]]
+    for A, B in zip(T_seq[:-1], T_seq[1:]):
+        dp = B[:3, 3] - A[:3, 3]
+        w = matrix_to_rotvec(A[:3, :3].T @ B[:3, :3])
+        if np.linalg.norm(dp) < 1e-6 and np.linalg.norm(w) < 1e-6:
+            continue
+        n = max(1, int(np.ceil(max(np.linalg.norm(dp) / step_m, np.linalg.norm(w) / rot_step_rad))))
+        for s in np.arange(1, n + 1) / n:
+            T = np.eye(4)
+            T[:3, :3] = A[:3, :3] @ rotvec_to_matrix(s * w)
+            T[:3, 3] = A[:3, 3] + s * dp
+            out.append(T)
+    return np.stack(out)
+
+
+def _joint_line(q0: np.ndarray, q1: np.ndarray, step: float) -> np.ndarray:
+    """Joint-space line q0 -> q1 without q0, steps no larger than `step` (M, 6)."""
+    n = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / step)))
+    return q0 + (q1 - q0) * (np.arange(1, n + 1) / n)[:, None]
+
+
+def _step_durations(Q: np.ndarray, P: np.ndarray, qd: np.ndarray, v: float) -> np.ndarray:
+    """Per dense step, the time the slowest limit needs (M-1,)."""
+    return np.maximum(np.max(np.abs(np.diff(Q, axis=0)) / qd, axis=1), np.linalg.norm(np.diff(P, axis=0), axis=1) / v)
+
+
+def _resample(s: np.ndarray, Q: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sample the piecewise-linear q(s) at the period; the last sample lands on or after the end."""
+    K = int(np.ceil(s[-1] / period - 1e-9)) + 1
+    t = np.arange(K) * period
+    tq = np.minimum(t, s[-1])
+    return t, np.stack([np.interp(tq, s, Q[:, j]) for j in range(6)], axis=1)
+
+
+def _time_parametrise(model: Nova2Model, Q, hold, config: PlanConfig, T_world_base):
+    """Times of the dense path, then resampled at the servo period; TCP curvature is fixed iteratively."""
+    qd, v, period = config.joint_speed_limits, config.tcp_speed_max_m_s, config.servo_period_s
+    P = np.einsum("ij,nj->ni", T_world_base[:3, :3], model.fk_batch(Q)[:, :3, 3])
+    dt = np.maximum(_step_durations(Q, P, qd, v), 1e-12)
+    dt = np.where(hold, np.maximum(dt, config.gripper_dwell_s), dt)
+    for _ in range(20):
+        s = np.concatenate([[0.0], np.cumsum(dt)])
+        t, q = _resample(s, Q, period)
+        p = model.fk_batch(q)[:, :3, 3]
+        ratio = np.linalg.norm(np.diff(p, axis=0), axis=1) / (v * period)
+        if len(ratio) == 0 or ratio.max() <= 1.0 - 1e-12:
+            break
+        # A joint-linear step bows the TCP off its chord: slow the dense steps under each fast sample.
+        for k in np.flatnonzero(ratio > 1.0 - 1e-12):
+            lo, hi = np.searchsorted(s, [t[k], t[k + 1]])
+            dt[max(lo - 1, 0):hi] *= ratio[k] * 1.01
+    return s, t, q
+
+
+def plan(program: list[Segment], model: Nova2Model, q_current, config: PlanConfig = PlanConfig(),
+         T_world_base: np.ndarray | None = None) -> Plan:
+    """Solve IK for the program from q_current and time-parametrise it at the servo period.
+
+    Unreachable waypoints do not raise: the plan still comes back and its `ik` report says which
+    waypoint failed and why (pre-flight refuses it).
+    """
+    T_world_base = np.eye(4) if T_world_base is None else np.asarray(T_world_base, dtype=np.float64)
+    T_base_world = np.linalg.inv(T_world_base)
+    q = np.asarray(q_current, dtype=np.float64).reshape(6).copy()
+    ik_cfg = dataclasses.replace(model.ik_config, max_joint_step_rad=config.max_joint_jump_rad)
+    Q, seg_of, hold = [q], [0], []
+    iks, ik_seg, ik_T, events = [], [], [], []
+    for si, seg in enumerate(program):
+        if seg.kind == "gripper":
+            events.append((len(Q) - 1, int(seg.gripper)))
+            Q.append(q.copy()), seg_of.append(si), hold.append(True)
+            continue
+        if seg.kind == "joint":
+            targets, qs = seg.T_world_tcp, []
+            for T in targets:
+                r = model.ik(T_base_world @ T, q, ik_cfg)
+                iks.append(IKPath(r.q[None], np.array([r.reachable]), np.array([r.pos_err_m]),
+                                  np.array([r.rot_err_rad]), [r.reason]))
+                qs.append(_joint_line(q, r.q, config.joint_step_rad))
+                q = r.q
+            qs = np.concatenate(qs)
+        elif seg.kind == "cartesian":
+            start = T_world_base @ model.fk(q)
+            targets = densify(np.concatenate([start[None], seg.T_world_tcp]), config.cart_step_m,
+                              config.cart_rot_step_rad)[1:]
+            if len(targets) == 0:
+                continue
+            path = model.ik_path(T_base_world @ targets, q, ik_cfg)
+            iks.append(path)
+            qs, q = path.q, path.q[-1]
+        else:
+            raise ValueError(f"segment {seg.name!r}: kind should be joint, cartesian or gripper, got {seg.kind!r}.")
+        ik_seg += [si] * len(targets)
+        ik_T.append(np.asarray(targets))
+        Q += list(qs)
+        seg_of += [si] * len(qs)
+        hold += [False] * len(qs)
+    Q = np.asarray(Q)
+    seg_of = np.asarray(seg_of)
+    if len(Q) == 1:  # nothing moves: one sample at the start
+        s, t, q_s = np.zeros(1), np.zeros(1), Q.copy()
+    else:
+        s, t, q_s = _time_parametrise(model, Q, np.asarray(hold), config, T_world_base)
+    dense_idx = np.minimum(np.searchsorted(s, t - 1e-12), len(Q) - 1)
+    return Plan(
+        t=t,
+        q=q_s,
+        T_world_tcp=T_world_base @ model.fk_batch(q_s),
+        segment=seg_of[dense_idx],
+        segment_names=tuple(sg.name for sg in program),
+        gripper_events=tuple((int(np.searchsorted(t, s[i] - 1e-9)), v) for i, v in events),
+        ik=IKPath.concatenate(iks),
+        ik_segment=np.asarray(ik_seg, dtype=int),
+        ik_T_world_tcp=np.concatenate(ik_T) if ik_T else np.zeros((0, 4, 4)),
+        T_world_base=T_world_base,
+    )
