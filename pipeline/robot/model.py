@@ -282,7 +282,12 @@ class Nova2Model:
             return IKResult(q, True, pe, re, total, "")
         at_limit = [JOINT_NAMES[j] for j in range(6) if q[j] <= Q_MIN[j] + 1e-6 or q[j] >= Q_MAX[j] - 1e-6]
         why = f"IK did not converge: {pe * 1000:.1f} mm and {re:.3f} rad from the target after {total} iterations"
-        why += f" ({', '.join(at_limit)} at its limit)" if at_limit else " (orientation or position out of reach)"
+        if at_limit:
+            why += f" ({', '.join(at_limit)} at its limit)"
+        elif abs(q[2]) < 0.02:
+            why += f" (elbow fully stretched, joint3 at {q[2]:.3f} rad: the wrist centre is out of reach)"
+        else:
+            why += " (this position and orientation are out of reach from the seed)"
         return IKResult(q, False, pe, re, total, why)
 
     def ik_path(self, T_seq, q_seed, config: IKConfig | None = None) -> IKPath:

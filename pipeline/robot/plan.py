@@ -280,3 +280,198 @@ def plan(program: list[Segment], model: Nova2Model, q_current, config: PlanConfi
         ik_T_world_tcp=np.concatenate(ik_T) if ik_T else np.zeros((0, 4, 4)),
         T_world_base=T_world_base,
     )
+
+
+# Pre-flight ---------------------------------------------------------------------------------------
+
+_MOVING_LINKS = ("Link1", "Link2", "Link3", "Link4", "Link5", "Link6", "tcp")
+
+
+def _where(plan: Plan, k: int) -> str:
+    """'sample k (t = ..., segment ...)' for failure details."""
+    seg = plan.segment_names[plan.segment[k]] if len(plan.segment) > k and plan.segment_names else "?"
+    return f"sample {k} (t = {plan.t[k]:.2f} s, segment '{seg}')"
+
+
+def _xyz(p) -> str:
+    return f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m"
+
+
+def _check_ik(plan: Plan) -> Check:
+    ik, n = plan.ik, len(plan.ik.reachable)
+    i = ik.first_failure
+    if i is None:
+        worst = (ik.pos_err_m.max() * 1000, ik.rot_err_rad.max()) if n else (0.0, 0.0)
+        return Check("ik", True, f"all {n} waypoints reachable (worst error {worst[0]:.3f} mm, {worst[1]:.4f} rad).")
+    seg = plan.segment_names[plan.ik_segment[i]]
+    n_bad = int((~ik.reachable).sum())
+    return Check("ik", False, f"waypoint {i} of {n} (segment '{seg}', TCP at {_xyz(plan.ik_T_world_tcp[i][:3, 3])}) "
+                              f"is unreachable: {ik.reasons[i]}; {n_bad} waypoints fail in all.", i)
+
+
+def _check_joint_limits(plan: Plan) -> Check:
+    over = np.maximum(plan.q - Q_MAX, Q_MIN - plan.q)
+    bad = np.argwhere(over > 1e-9)
+    if len(bad) == 0:
+        return Check("joint-limits", True, f"all {len(plan.q)} samples inside the joint limits.")
+    k, j = bad[0]
+    lim = Q_MAX[j] if plan.q[k, j] > 0 else Q_MIN[j]
+    return Check("joint-limits", False, f"{_where(plan, k)}: {JOINT_NAMES[j]} at {plan.q[k, j]:.3f} rad is beyond "
+                                        f"its limit {lim:.3f} rad.", int(k))
+
+
+def _check_box(plan: Plan, points: np.ndarray, config: PlanConfig) -> Check:
+    lo, hi = np.asarray(config.workspace_min_m), np.asarray(config.workspace_max_m)
+    out = np.any((points < lo - 1e-9) | (points > hi + 1e-9), axis=2)  # (K, L)
+    bad = np.argwhere(out)
+    box = ", ".join(f"{a} [{lo[i]:.2f}, {hi[i]:.2f}]" for i, a in enumerate("xyz"))
+    if len(bad) == 0:
+        return Check("workspace", True, f"TCP and link origins stay inside the box {box} m.")
+    k, li = bad[0]
+    return Check("workspace", False, f"{_where(plan, k)}: {_MOVING_LINKS[li]} at {_xyz(points[k, li])} is outside the "
+                                     f"workspace box {box} m ({int(out.any(1).sum())} samples outside).", int(k))
+
+
+def _check_table(plan: Plan, points: np.ndarray, config: PlanConfig) -> Check:
+    z_min = config.table_z_m + config.table_margin_m
+    bad = np.argwhere(points[:, :, 2] < z_min - 1e-9)
+    if len(bad) == 0:
+        return Check("table", True, f"TCP and link origins stay above z = {z_min:.3f} m (lowest "
+                                    f"{points[:, :, 2].min():.3f} m).")
+    k, li = bad[0]
+    return Check("table", False, f"{_where(plan, k)}: {_MOVING_LINKS[li]} at z = {points[k, li, 2]:.3f} m is below the "
+                                 f"table plus margin, z = {z_min:.3f} m.", int(k))
+
+
+def _check_speed(plan: Plan, name: str, steps: np.ndarray, limits: np.ndarray, unit: str, labels) -> Check:
+    """steps (K-1, J) absolute displacements; limits (J,) per second."""
+    dt = np.diff(plan.t)
+    if np.any(dt <= 0):
+        k = int(np.flatnonzero(dt <= 0)[0])
+        return Check(name, False, f"time does not increase from sample {k} to {k + 1} "
+                                  f"({plan.t[k]:.4f} s -> {plan.t[k + 1]:.4f} s).", k)
+    speed = steps / dt[:, None]
+    ratio = speed / limits
+    if ratio.size == 0 or ratio.max() <= 1 + 1e-9:
+        peak = float(ratio.max()) if ratio.size else 0.0
+        return Check(name, True, f"peak {name} is {peak:.3f} of the limit.")
+    k, j = np.unravel_index(int(np.argmax(ratio > 1 + 1e-9)), ratio.shape)
+    return Check(name, False, f"{_where(plan, k)} -> {k + 1}: {labels[j]} moves at {speed[k, j]:.3f} {unit}, limit "
+                              f"{limits[j]:.3f} {unit} ({int((ratio > 1 + 1e-9).any(1).sum())} steps too fast).", int(k))
+
+
+def _check_jumps(plan: Plan, config: PlanConfig) -> Check:
+    limit = min(config.max_joint_jump_rad, float(QD_MAX.min()) * config.servo_period_s)
+    d = np.abs(np.diff(plan.q, axis=0))
+    bad = np.argwhere(d > limit * (1 + 1e-9))
+    if len(bad) == 0:
+        peak = float(d.max()) if d.size else 0.0
+        return Check("jumps", True, f"largest step between samples is {peak:.4f} rad (limit {limit:.4f} rad).")
+    k, j = bad[0]
+    return Check("jumps", False, f"{_where(plan, k)} -> {k + 1}: {JOINT_NAMES[j]} jumps {d[k, j]:.3f} rad, more than the "
+                                 f"{limit:.4f} rad the arm can move in one {config.servo_period_s:.3f} s servo period.",
+                 int(k))
+
+
+def _check_start(plan: Plan, q_current: np.ndarray, config: PlanConfig) -> Check:
+    d = np.abs(plan.q[0] - q_current)
+    j = int(np.argmax(d))
+    if d[j] <= config.start_tolerance_rad:
+        return Check("start", True, f"first sample within {d[j]:.4f} rad of the current joints.")
+    return Check("start", False, f"sample 0: {JOINT_NAMES[j]} is {d[j]:.3f} rad from the robot's current "
+                                 f"{q_current[j]:.3f} rad (tolerance {config.start_tolerance_rad:.3f} rad).", 0)
+
+
+def _segment_distance(P: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of points P (n, 3) from the segment a-b."""
+    ab = b - a
+    s = np.clip((P - a) @ ab / max(float(ab @ ab), 1e-18), 0.0, 1.0)
+    return np.linalg.norm(P - (a + s[:, None] * ab), axis=1)
+
+
+def _check_collision(plan: Plan, model: Nova2Model, config: PlanConfig, cloud: np.ndarray | None,
+                     grasped: np.ndarray | None) -> Check:
+    if cloud is None or len(cloud) == 0:
+        return Check("collision", True, "no point cloud given: nothing to collide with.")
+    keep = ~grasped if grasped is not None else np.ones(len(cloud), dtype=bool)
+    P = cloud[keep]
+    if len(P) == 0:
+        return Check("collision", True, "only the grasped object's points were given (exempt).")
+    tree, c = cKDTree(P), config.collision_clearance_m
+    R_wb, p_wb = plan.T_world_base[:3, :3], plan.T_world_base[:3, 3]
+    half = np.asarray(config.gripper_half_extents_m)
+    hits = []  # (sample, part, clearance, point)
+    for k, q in enumerate(plan.q):
+        p0, p1, radii, names = model.collision_capsules(q)
+        p0, p1 = p0 @ R_wb.T + p_wb, p1 @ R_wb.T + p_wb
+        mid, reach = (p0 + p1) / 2, np.linalg.norm(p1 - p0, axis=1) / 2 + radii + c
+        for ci, idx in enumerate(tree.query_ball_point(mid, reach)):
+            if idx:
+                d = _segment_distance(P[idx], p0[ci], p1[ci]) - radii[ci]
+                m = int(np.argmin(d))
+                if d[m] < c:
+                    hits.append((k, names[ci], float(d[m]), P[idx[m]]))
+        T = plan.T_world_tcp[k]
+        centre = T[:3, :3] @ np.asarray(config.gripper_center_tcp_m) + T[:3, 3]
+        idx = tree.query_ball_point(centre, float(np.linalg.norm(half)) + c)
+        if idx:
+            local = (P[idx] - centre) @ T[:3, :3]
+            d = np.linalg.norm(np.maximum(np.abs(local) - half, 0.0), axis=1)
+            m = int(np.argmin(d))
+            if d[m] < c:
+                hits.append((k, "gripper", float(d[m]), P[idx[m]]))
+    n_exempt = int(len(cloud) - len(P))
+    if not hits:
+        return Check("collision", True, f"arm and gripper keep {c:.3f} m from all {len(P)} cloud points "
+                                        f"({n_exempt} grasped-object points exempt).")
+    k, part, d, p = hits[0]
+    n_samples = len({h[0] for h in hits})
+    return Check("collision", False, f"{_where(plan, k)}: {part} is {d:.3f} m from a cloud point at {_xyz(p)}, "
+                                     f"clearance is {c:.3f} m ({n_samples} samples collide).", k)
+
+
+def preflight(plan: Plan, model: Nova2Model, config: PlanConfig, q_current, cloud_world=None,
+              grasped_mask=None, calibrated: bool = False) -> Preflight:
+    """Check a plan before dispatch: ik, joint-limits, workspace, joint-speed, tcp-speed, timing, table,
+    collision, jumps, start and calibration. Geometry is recomputed from plan.q (what is streamed).
+
+    Args:
+        cloud_world: (P, 3) scene points in the world frame, or None.
+        grasped_mask: (P,) bool, True for the grasped object's points (exempt), or None.
+        calibrated: whether the camera-to-robot transform comes from a real calibration.
+    """
+    q_current = np.asarray(q_current, dtype=np.float64).reshape(6)
+    cloud = None if cloud_world is None else np.asarray(cloud_world, dtype=np.float64)
+    if cloud is not None and (cloud.ndim != 2 or cloud.shape[1] != 3):
+        raise ValueError(f"cloud_world should have shape (P, 3), got {cloud.shape}.")
+    grasped = None if grasped_mask is None else np.asarray(grasped_mask, dtype=bool)
+    if grasped is not None and (cloud is None or grasped.shape != (len(cloud),)):
+        raise ValueError(f"grasped_mask should have shape (P,) matching cloud_world, got {grasped.shape}.")
+    if len(plan.q) == 0:
+        return Preflight((Check("samples", False, "the plan has no samples."),))
+    T_wb = plan.T_world_base
+    poses = [model.link_poses(q) for q in plan.q]
+    points = np.array([[(T_wb @ ps[n])[:3, 3] for n in _MOVING_LINKS] for ps in poses])  # (K, 7, 3)
+    p_tcp = points[:, -1]
+    period = config.servo_period_s
+    uniform = np.allclose(np.diff(plan.t), period, rtol=0, atol=1e-9)
+    checks = (
+        _check_ik(plan),
+        _check_joint_limits(plan),
+        _check_box(plan, points, config),
+        _check_speed(plan, "joint-speed", np.abs(np.diff(plan.q, axis=0)), config.joint_speed_limits, "rad/s",
+                     JOINT_NAMES),
+        _check_speed(plan, "tcp-speed", np.linalg.norm(np.diff(p_tcp, axis=0), axis=1)[:, None],
+                     np.array([config.tcp_speed_max_m_s]), "m/s", ("the TCP",)),
+        Check("timing", bool(uniform), f"samples {'are' if uniform else 'are not'} spaced at the "
+                                       f"{period:.3f} s servo period ({len(plan.t)} samples, {plan.duration_s:.2f} s)."),
+        _check_table(plan, points, config),
+        _check_collision(plan, model, config, cloud, grasped),
+        _check_jumps(plan, config),
+        _check_start(plan, q_current, config),
+        Check("calibration", bool(calibrated),
+              "camera-to-robot calibration present." if calibrated else
+              "no real camera-to-robot calibration: a camera-framed session cannot be dispatched; "
+              "calibrate the camera against the robot and load the result."),
+    )
+    return Preflight(checks)
