@@ -281,7 +281,8 @@ class DobotClient:
         cp: int | None = None, user: int | None = None, tool: int | None = None,
     ) -> int:
         """Queue a straight-line move; `speed_mm_s` (absolute) overrides `v` and SpeedFactor."""
-        opts = _options(user=user, tool=tool, a=a, v=v, speed=None if speed_mm_s is None else int(round(speed_mm_s)), cp=cp)
+        speed = None if speed_mm_s is None else int(round(speed_mm_s))
+        opts = _options(user=user, tool=tool, a=a, v=v, speed=speed, cp=cp)
         cmd = format_request("MovL", pose=_fmt_pose(pose_mm_deg), **opts)
         return self._queue_id(self.send(cmd), cmd)
 
@@ -367,7 +368,8 @@ class DobotClient:
             try:
                 chunk = sock.recv(65536)
             except socket.timeout:
-                self._set_fb_error(f"no feedback bytes from {self.host}:{self.feedback_port} for {self.timeout_s} s")
+                where = f"{self.host}:{self.feedback_port}"
+                self._set_fb_error(f"no feedback bytes from {where} for {self.timeout_s} s")
                 continue
             except OSError as e:
                 if not self._fb_stop.is_set():
@@ -425,22 +427,30 @@ class DobotClient:
     def wait_done(self, command_id: int, timeout_s: float = 30.0, max_age_s: float = 0.5) -> Feedback:
         """Wait until feedback shows CurrentCommandId == command_id and RobotMode == 5 (ENABLE).
 
-        Raises DobotAlarm (with the GetErrorID alarms) if the arm enters RobotMode 9, DobotError if it
-        is disabled or powered off meanwhile, DobotTimeout after `timeout_s`.
+        Only packets that arrive after the call are used. Raises DobotAlarm (with the GetErrorID
+        alarms) if the arm is in RobotMode 9, DobotError if it is disabled or powered off meanwhile
+        (both confirmed with RobotMode() on the dashboard, so a stale packet cannot trigger them),
+        DobotTimeout after `timeout_s`.
         """
         what = f"wait_done({command_id})"
         deadline = time.monotonic() + timeout_s
+        seen = self.feedback_count
         while True:
             fb = self.latest_feedback(max_age_s)
-            if fb.robot_mode == RobotMode.ERROR:
-                raise DobotAlarm(self.alarms(), what)
-            if fb.current_command_id == command_id and fb.robot_mode == RobotMode.ENABLE:
-                return fb
-            if fb.robot_mode in (RobotMode.DISABLED, RobotMode.POWEROFF):
-                raise DobotError(-1, f"robot left the enabled state (RobotMode {fb.robot_mode})", what)
+            count = self.feedback_count
+            if count > seen:
+                seen = count
+                if fb.current_command_id == command_id and fb.robot_mode == RobotMode.ENABLE:
+                    return fb
+                if fb.robot_mode in (RobotMode.ERROR, RobotMode.DISABLED, RobotMode.POWEROFF):
+                    mode = self.robot_mode()
+                    if mode == RobotMode.ERROR:
+                        raise DobotAlarm(self.alarms(), what)
+                    if mode in (RobotMode.DISABLED, RobotMode.POWEROFF):
+                        raise DobotError(-1, f"robot left the enabled state (RobotMode {mode})", what)
             if time.monotonic() > deadline:
                 raise DobotTimeout(
                     f"{self.host}: command {command_id} not done after {timeout_s} s "
                     f"(CurrentCommandId {fb.current_command_id}, RobotMode {fb.robot_mode})"
                 )
-            time.sleep(0.004)
+            time.sleep(0.002)
