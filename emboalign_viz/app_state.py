@@ -83,6 +83,7 @@ class AppState:
         self._recording_files: list[str] = []
         self._closed = False
         self.last_error: str | None = None
+        self.last_costs_push: float | None = None  # perf_counter() when the last selection's costs were pushed
         self.edit_results: list = []  # program_edits.EditResult of every applied edit, oldest first
         self._recorder = None
         if session is not None:
@@ -329,7 +330,10 @@ class AppState:
 
         with self._lock:
             self._cancel = threading.Event()
+        self.last_costs_push = None
         result = apply_edit(self.trial, edit, self._run_one)
+        if self.last_costs_push is not None:  # when the panels had the new costs (before saving them)
+            result = replace(result, costs_pushed_s=self.last_costs_push - edit.submitted)
         if self.session is not None and self.trial.config.to_dict() != self.session.manifest.get("config"):
             try:  # eps / lambda edits persist, so a reopened session and the report see the same parameters
                 self.session.set_config(self.trial.config)
@@ -368,6 +372,10 @@ class AppState:
             self._notify("stages")
 
     def _on_record(self, record: StageRecord, output: Any) -> None:
+        if record.stage == "selection" and record.state == "done":
+            # The new costs go to the browsers first; saving and logging them follows.
+            self._notify("costs")
+            self.last_costs_push = time.perf_counter()
         if self._recorder is not None:
             self._recorder.rec = self._rec
             try:

@@ -87,6 +87,20 @@ async ([name, steps, timeoutMs]) => {
 """
 
 
+# Wait until the page has drawn everything queued (the previous edit's re-optimization included):
+# `quiet` animation frames in a row that each came within 40 ms of the last.
+_IDLE_JS = """
+async ([quiet, timeoutMs]) => {
+  const t0 = performance.now(); let last = performance.now(); let n = 0;
+  while (n < quiet) {
+    await new Promise(r => requestAnimationFrame(r));
+    const now = performance.now(); n = (now - last < 40) ? n + 1 : 0; last = now;
+    if (now - t0 > timeoutMs) return -1;
+  }
+  return performance.now() - t0;
+}
+"""
+
 # The page's own ceiling: frames per second it draws with nothing changing but forced re-renders.
 _RENDER_CEILING_JS = """
 async () => {
@@ -204,12 +218,15 @@ def bench_viewer(n_rollouts: int = 16, n_frames: int = 48, *, repeats: int = 5, 
 
 
 def _bench_apply(state, view, page, repeats: int) -> dict[str, Any]:
-    browser_ms, server_ms = [], []
+    browser_ms, server_ms, idle_ms = [], [], []
     for i in range(repeats):
         state.wait_idle(900)  # the re-optimization of the previous edit is not counted
         source = _tweak(state.trial.program.source, i)
         view.constraints.editor.value = source
         time.sleep(0.3)  # the editor's new text has reached the page
+        # The clock starts on an idle page: what the previous edit's re-optimization still has the page
+        # drawing is not part of this edit (the issue excludes the re-optimization).
+        idle_ms.append(float(page.evaluate(_IDLE_JS, [10, 20_000])))
         marker = f"Costs under v{state.trial.program.version + 1}"
         n = len(state.edit_results)
         ms = page.evaluate(_APPLY_JS, [marker, 20_000])
@@ -222,7 +239,8 @@ def _bench_apply(state, view, page, repeats: int) -> dict[str, Any]:
         res = state.edit_results[-1]
         server_ms.append(1000.0 * (res.costs_pushed_s or float("nan")))
     return {"apply_ms": browser_ms, "apply_ms_median": statistics.median(browser_ms),
-            "apply_server_ms": server_ms, "apply_server_ms_median": statistics.median(server_ms)}
+            "apply_server_ms": server_ms, "apply_server_ms_median": statistics.median(server_ms),
+            "page_settle_ms": idle_ms}
 
 
 def _bench_slider(state, view, page, steps: int) -> dict[str, Any]:
@@ -259,7 +277,9 @@ def format_result(r: dict[str, Any]) -> str:
         f"bench viewer: task {r['task']}, N = {r['n_rollouts']} ({r['lifted']} lifted), T = {r['n_frames']}, "
         f"cloud {r['cloud_points']} points (headless Chromium, software WebGL)",
         f"(a) Apply -> costs in the browser: median {r['apply_ms_median']:.0f} ms over {len(r['apply_ms'])} edits "
-        f"({', '.join(f'{x:.0f}' for x in r['apply_ms'])}); server side {r['apply_server_ms_median']:.0f} ms; "
+        f"({', '.join(f'{x:.0f}' for x in r['apply_ms'])}), each clicked on an idle page (it took "
+        f"{max(r['page_settle_ms']) / 1000:.1f} s at most to draw the previous edit's re-optimization); "
+        f"server side {r['apply_server_ms_median']:.0f} ms; "
         f"target <= {TARGET_APPLY_MS:.0f} ms: {ok_a} (ratio {r['apply_ratio_to_target']:.2f})",
         f"(b) time slider -> scene: {r['slider_fps']:.1f} fps over {r['slider_steps']} steps (median step "
         f"{r['slider_ms_median']:.0f} ms, worst {r['slider_ms_max']:.0f} ms); server side "

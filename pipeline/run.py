@@ -116,6 +116,9 @@ class Trial:
         on_record: called with (StageRecord, output) after every stage.
     """
 
+    _fp_key: tuple | None = None  # what the memoised fingerprints were computed for (see `fingerprint`)
+    _fp_cache: dict[str, str] = {}
+
     def __init__(
         self,
         config: PipelineConfig,
@@ -312,10 +315,28 @@ class Trial:
         raise KeyError(stage)
 
     def fingerprint(self, stage: str) -> str:
-        up = {u: self.fingerprint(u) for u in UPSTREAM[stage]}
-        if stage == "constraints" and self.program is not None:
-            up["program_version"] = self.program.version
-        return _fingerprint({"stage": stage, "params": self.stage_params(stage), "up": up})
+        """Hash of the stage's parameters and its upstream fingerprints (what decides reuse and staleness).
+
+        Memoised on everything `stage_params` reads (config, backends, keypoint / program versions,
+        edited source, imported observation, world), so the UI can ask for every stage's state often.
+        """
+        key = self._fingerprint_key()
+        if key != self._fp_key:
+            self._fp_key, self._fp_cache = key, {}
+        fp = self._fp_cache.get(stage)
+        if fp is None:
+            up = {u: self.fingerprint(u) for u in UPSTREAM[stage]}
+            if stage == "constraints" and self.program is not None:
+                up["program_version"] = self.program.version
+            fp = _fingerprint({"stage": stage, "params": self.stage_params(stage), "up": up})
+            self._fp_cache[stage] = fp
+        return fp
+
+    def _fingerprint_key(self) -> tuple:
+        kp, prog = self.outputs.get("keypoints"), self.outputs.get("constraints")
+        return (self.config, tuple(sorted(self.backends.names.items())), None if kp is None else kp.version,
+                None if prog is None else (id(prog), prog.version), self._edited_source,
+                self._imported_observation is not None, self.world is None)
 
     # ------------------------------------------------------------------ running
 
