@@ -96,6 +96,11 @@ class ClientView:
             self.stages.update()
         elif kind == "outputs":
             self.update_all()
+        elif kind == "costs":  # selection just ran: the constraints' costs first, the rest with "outputs"
+            with self._lock:
+                self.constraints.update()
+            if self.client is not None:
+                self.client.flush()  # send them now, ahead of the scene and gallery updates that follow
         elif kind == "annotations":
             self.annotate.update()
         elif kind == "program" and self.state.edit_results:
