@@ -102,6 +102,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--author", action="append", default=None, help="only this annotator (repeatable)")
     p.add_argument("--include-benchmark", action="store_true", help="mix benchmark sessions into the main tables")
 
+    p = sub.add_parser("robot-sim", help="serve a simulated Dobot Nova 2 controller (TCP/IP V4) until Ctrl-C")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
+    p.add_argument("--dashboard-port", type=int, default=29999)
+    p.add_argument("--feedback-port", type=int, default=30004)
+    p = sub.add_parser("dispatch", help="pre-flight a stored session's trial on a Dobot; send it only with --arm")
+    p.add_argument("session_dir", type=Path)
+    p.add_argument("--host", required=True, help="the controller's address (robot-sim: 127.0.0.1)")
+    p.add_argument("--dashboard-port", type=int, default=29999)
+    p.add_argument("--feedback-port", type=int, default=30004)
+    p.add_argument("--arm", action="store_true", help="send the trial (without it only the pre-flight runs)")
+    p.add_argument("--source", choices=("simulated-controller", "real-robot"), default=None,
+                   help="verdict source (default: simulated-controller for a loopback host, else real-robot)")
+    p.add_argument("--json", action="store_true", help="end with one JSON object on the last stdout line")
+
     p = sub.add_parser("session", help="sessions on disk")
     ssub = p.add_subparsers(dest="session", required=True)
     s = ssub.add_parser("validate", help="check a session directory against the schema")
@@ -268,12 +282,38 @@ def cmd_report(args) -> int:
                       tags=args.tag, authors=args.author, include_benchmark=args.include_benchmark)
 
 
+def cmd_robot_sim(args) -> int:
+    from pipeline.robot.simulator import robot_sim_main
+
+    return robot_sim_main(args.host, args.dashboard_port, args.feedback_port)
+
+
+def cmd_dispatch(args) -> int:
+    from emboalign_viz.dispatch_cli import dispatch_session
+    from pipeline.robot.client import DobotConnectionError, DobotTimeout
+
+    if not args.session_dir.is_dir():
+        raise UsageError(f"{args.session_dir}: no such session directory")
+    try:
+        result = dispatch_session(args.session_dir, args.host, arm=args.arm, dashboard_port=args.dashboard_port,
+                                  feedback_port=args.feedback_port, source=args.source,
+                                  out=lambda line: sys.stdout.write(line + "\n"))
+    except (DobotConnectionError, DobotTimeout) as e:
+        raise UsageError(f"cannot reach the controller: {e}")
+    if args.json:
+        _print_json(result)
+    if not args.arm:
+        return 0 if result["preflight"]["ok"] else 1
+    return 0 if result["outcome"] == "completed" else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session,
-                "report": cmd_report, "demo": cmd_app, "open": cmd_app, "app": cmd_app}
+                "report": cmd_report, "demo": cmd_app, "open": cmd_app, "app": cmd_app,
+                "robot-sim": cmd_robot_sim, "dispatch": cmd_dispatch}
     from emboalign_viz.schema import SessionError
 
     try:
