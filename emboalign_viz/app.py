@@ -20,8 +20,10 @@ from emboalign_viz.app_state import AppState
 from emboalign_viz.panels import ClientScene, RolloutsPanel, SharedScene, StageBar, TimeControls
 from emboalign_viz.panels.annotate import AnnotatePanel, open_in_app
 from emboalign_viz.panels.constraints import ConstraintsPanel
-from emboalign_viz.panels.optimizer import OptimizerPanel
+from emboalign_viz.panels.dispatch import DispatchPanel, LiveRobot
 from emboalign_viz.panels.keypoints import KeypointsPanel
+from emboalign_viz.panels.optimizer import OptimizerPanel
+from emboalign_viz.robot_link import RobotLink
 
 PLAYBACK_TICK_S = 1.0 / 30.0
 
@@ -80,6 +82,9 @@ class ClientView:
             self.constraints = ConstraintsPanel(gui, self.state, client_id, self.notify)
         with self.side_panel.add_tab("Optimizer", viser.Icon.CHART_LINE):
             self.optimizer = OptimizerPanel(gui, target.scene, self.state, client_id, prefix=f"/client{client_id}")
+        with self.side_panel.add_tab("Robot", viser.Icon.ROBOT):
+            self.robot = DispatchPanel(gui, target.scene, self.state, app.robot, client_id, self.notify,
+                                       prefix=f"/client{client_id}")
         self.side_panel.dock_left()
         self.side_panel.set_width(480)
         self.scene = ClientScene(target.scene, self.state, client_id, prefix=f"/client{client_id}")
@@ -185,7 +190,7 @@ class ClientView:
     def remove(self) -> None:
         self._unsubscribe()
         for p in (self.time, self.stages, self.rollouts, self.keypoints, self.annotate, self.constraints,
-                  self.optimizer, self.scene):
+                  self.optimizer, self.robot, self.scene):
             p.remove()
         self.session_folder.remove()
         self.side_panel.remove()
@@ -200,11 +205,16 @@ class App:
         url: the address the server was printed at.
         picker: a function returning the `SessionStore` to offer in a session picker, or None.
         initial_rollout, initial_frame: where new browsers start (from `open --rollout --frame`).
+        dispatch_token: what the Robot tab asks for before dispatching (None: not asked; the app
+            sets one when it is bound beyond loopback).
     """
 
     def __init__(self, server: viser.ViserServer, state: AppState | None, *, url: str = "",
-                 picker=None, initial_rollout: int | None = None, initial_frame: int | None = None) -> None:
+                 picker=None, initial_rollout: int | None = None, initial_frame: int | None = None,
+                 dispatch_token: str | None = None) -> None:
         self.server = server
+        self.robot = RobotLink(lambda: self.state, token=dispatch_token)
+        self.live_robot = LiveRobot(server, self.robot)
         self.state = state
         self.url = url
         self.initial_rollout = initial_rollout
@@ -281,6 +291,8 @@ class App:
                 self.state.drop_client(client.client_id)
         if view is not None:
             view._unsubscribe()
+            view.robot.remove()
+        self.robot.client_left(client.client_id)
 
     def _tick(self) -> None:
         last = time.monotonic()
@@ -302,13 +314,15 @@ class App:
         """Stop playback, the worker and the server."""
         self._stop.set()
         self._ticker.join(timeout=2)
+        self.robot.close()
         if self.state is not None:
             self.state.close()
         self.server.stop()
 
 
 def serve(state: AppState | None, server: viser.ViserServer, *, url: str = "", picker=None,
-          initial_rollout: int | None = None, initial_frame: int | None = None) -> App:
+          initial_rollout: int | None = None, initial_frame: int | None = None,
+          dispatch_token: str | None = None) -> App:
     """Compose the app on an existing server and return it (the caller keeps the process alive)."""
     return App(server, state, url=url, picker=picker, initial_rollout=initial_rollout,
-               initial_frame=initial_frame)
+               initial_frame=initial_frame, dispatch_token=dispatch_token)

@@ -61,6 +61,17 @@ def start_server(host: str = LOCALHOST, port: int = DEFAULT_PORT, *, out: TextIO
     return server, url
 
 
+def dispatch_token_for(host: str, out: TextIO | None = None) -> str | None:
+    """A dispatch token when the app is reachable beyond loopback (printed here, typed in the Robot tab)."""
+    if host in (LOCALHOST, "localhost", "::1"):
+        return None
+    from emboalign_viz.robot_link import new_token
+
+    token = new_token()
+    (out or sys.stdout).write(f"robot dispatch token: {token} (the Robot tab asks for it before sending)\n")
+    return token
+
+
 def _wait_forever(app: App) -> None:
     try:
         threading.Event().wait()
@@ -112,7 +123,7 @@ def demo(task: str = "stack", seed: int = 0, host: str = LOCALHOST, port: int = 
     except BaseException:
         server.stop()
         raise
-    app = serve(state, server, url=url)
+    app = serve(state, server, url=url, dispatch_token=dispatch_token_for(host, out))
     out.write(f"session {state.session.path}\nopen {url}\n")
     out.flush()
     if block:
@@ -131,7 +142,8 @@ def open_session(path: Path | str, host: str = LOCALHOST, port: int = DEFAULT_PO
     except BaseException:
         state.close()
         raise
-    app = serve(state, server, url=url, initial_rollout=rollout, initial_frame=frame)
+    app = serve(state, server, url=url, initial_rollout=rollout, initial_frame=frame,
+                dispatch_token=dispatch_token_for(host, out))
     out.write(f"session {state.session.path}\nopen {url}\n")
     out.flush()
     if block:
@@ -147,7 +159,8 @@ def app(store: Path | None = None, host: str = LOCALHOST, port: int = DEFAULT_PO
     out = out or sys.stdout
     root = resolve_store(store)
     server, url = start_server(host, port, out=out)
-    application = serve(None, server, url=url, picker=lambda: SessionStore(root))
+    application = serve(None, server, url=url, picker=lambda: SessionStore(root),
+                        dispatch_token=dispatch_token_for(host, out))
     out.write(f"store {root}\nopen {url}\n")
     out.flush()
     if block:

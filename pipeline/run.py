@@ -89,15 +89,22 @@ class Backends:
     tracker: Any
     depth: Any
     grasp: Any
+    video: Any = None  # pipeline.generation.VideoGenerator; None: the embedded tabletop's generator
+    vlm: Any = None  # pipeline.generation.ConstraintWriter; None: the embedded tabletop's recorded program
 
     @property
     def names(self) -> dict[str, str]:
-        return {
+        out = {
             "plausibility": self.plausibility.name,
             "tracking": self.tracker.name,
             "depth": self.depth.name,
             "grasp": self.grasp.name,
         }
+        if self.video is not None:
+            out["video"] = self.video.name
+        if self.vlm is not None:
+            out["vlm"] = self.vlm.name
+        return out
 
 
 class NoRolloutAccepted(Exception):
@@ -291,9 +298,15 @@ class Trial:
             return {"edit_version": kp.version if kp is not None and kp.version > 1 else 1}
         if stage == "constraints":
             src = self._edited_source
-            return {"source": hashlib.sha1(src.encode()).hexdigest()[:12] if src else "vlm"}
+            d = {"source": hashlib.sha1(src.encode()).hexdigest()[:12] if src else "vlm"}
+            if "vlm" in b:
+                d["backend"] = b["vlm"]
+            return d
         if stage == "rollouts":
-            return {"n": c.n_rollouts, "t": c.n_frames, "seed": c.seed}
+            d = {"n": c.n_rollouts, "t": c.n_frames, "seed": c.seed}
+            if "video" in b:
+                d["backend"] = b["video"]
+            return d
         if stage == "plausibility":
             return {"backend": b["plausibility"], "C": c.plausibility_context, "M": c.plausibility_predict}
         if stage == "tracking":
@@ -427,15 +440,20 @@ class Trial:
         if self._edited_source is not None and self.program is not None:
             prog = self.program
             return prog, prog.backend, f"version {prog.version} ({prog.origin})"
-        if self.world is None:
-            raise RuntimeError("no constraint program: import one or connect a VLM backend")
-        from pipeline.sim import recorded_program
+        if self.backends.vlm is not None:
+            answer = self.backends.vlm.write(self.outputs["observation"], self.outputs["keypoints"], ctx)
+            source, meta, backend = answer.source, dict(answer.metadata), self.backends.vlm.name
+        elif self.world is None:
+            raise RuntimeError("no constraint program: import one (--constraints) or connect a VLM backend")
+        else:
+            from pipeline.sim import recorded_program
 
-        source, meta = recorded_program(self.world, self.outputs["keypoints"])
+            source, meta = recorded_program(self.world, self.outputs["keypoints"])
+            backend = "embedded:recorded-program"
         self._vlm_meta = meta
         parent = self.programs[-1].version if self.programs else None
         prog = parse_program(source, version=(parent or 0) + 1, parent_version=parent, origin="vlm",
-                             backend="embedded:recorded-program", metadata=meta)
+                             backend=backend, metadata=meta)
         self.programs.append(prog)
         failed = [c.name for c in prog.constraints if c.error]
         note = f"{len(prog.constraints)} constraints"
@@ -449,9 +467,15 @@ class Trial:
         from pipeline.sim import generate_rollouts
         from pipeline.video import decode_mp4, encode_mp4
 
-        if self.world is None:
-            raise RuntimeError("rollouts: no video generator for an imported scene without --rollouts")
         c = self.config
+        if self.backends.video is not None:
+            rs = self.backends.video.generate(self.outputs["observation"], c.n_rollouts, c.n_frames, c.seed, ctx)
+            self.sim_private = None
+            self._depth_cache.clear()
+            return rs, rs.backend, f"{rs.count} rollouts x {rs.rollouts[0].frames.shape[0] if rs.count else 0} frames"
+        if self.world is None:
+            raise RuntimeError("rollouts: no video generator for an imported scene (import --rollouts DIR, "
+                               "or pick a video backend)")
         raw, private = generate_rollouts(self.world, n=c.n_rollouts, t=c.n_frames, seed=c.seed, ctx=ctx.sub(0, 0.8))
         self.sim_private = private
         self._depth_cache.clear()
@@ -650,6 +674,15 @@ class Trial:
         traj = self.outputs["optimize"].trajectory
         ex = self.execute_trajectory(traj)
         return ex, ex.verdict.source, ex.verdict.reason
+
+    def record_execution(self, execution: Execution, *, backend: str, note: str = "",
+                         duration_s: float = 0.0) -> StageRecord:
+        """Store an execution made outside the stage graph (a dispatch to a robot) as the execute stage's
+        newest version; `backend` names who executed it (e.g. "dobot:127.0.0.2")."""
+        if not isinstance(execution, Execution):
+            raise TypeError(f"record_execution: expected an Execution, got {type(execution).__name__}")
+        self.outputs["execute"] = execution
+        return self._record("execute", "done", backend, duration_s, note=note)
 
     def execute_trajectory(self, traj: Trajectory, grasp: Grasp | None = None) -> Execution:
         """Run a trajectory on the embedded tabletop; its success check judges the trial."""

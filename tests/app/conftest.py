@@ -55,6 +55,7 @@ def make_app(tmp_path, server):
     yield build
     for app in apps:
         app._stop.set()
+        app.robot.close()
         if app.state is not None:
             app.state.close()
 
