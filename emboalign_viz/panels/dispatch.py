@@ -242,6 +242,10 @@ class DispatchPanel:
             if now - self._last_status < 0.25:  # live state at most 4 redraws a second per browser
                 return
             self._last_status = now
+        if kind == "dispatch" and not self.link.dispatching and self.link.last_record is not None:
+            rec = self.link.last_record
+            self.message.content = (f"{'✓' if rec.outcome == 'completed' else '⚠'} dispatch {rec.outcome}: {rec.reason}"
+                                    " · stored as a new Execute version")
         self.update()
 
     def update(self) -> None:
