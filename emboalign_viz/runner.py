@@ -97,6 +97,8 @@ class SessionRecorder:
                 common["origin"] = "edit"
             s.save_output(record.stage, output, **common)
             self._log(record.stage, output)
+            if record.stage == "constraints" and output.origin == "vlm":
+                self._save_vlm_exchange(record.version)
             if record.stage == "selection":
                 self._resave_on_demand()
         elif record.state == "failed":
@@ -111,6 +113,21 @@ class SessionRecorder:
                               f"{record.backend}{err}{extra}"[:200])
         if record.stage in ("tracking", "depth") and output is not None:
             self._saved_counts[record.stage] = len(output.tracks)
+
+    def _save_vlm_exchange(self, version: int) -> None:
+        """A VLM-written program: keep what was asked and answered beside it (vlm/vN/)."""
+        meta = self.trial.vlm_metadata
+        if not any(k in meta for k in ("prompt", "raw_answer")):
+            return  # the embedded recorded program: nothing was asked
+        import json
+
+        folder = f"vlm/v{version}"
+        if meta.get("prompt") is not None:
+            self.session.save_text(f"{folder}/prompt.txt", str(meta["prompt"]))
+        if meta.get("raw_answer") is not None:
+            self.session.save_text(f"{folder}/raw_answer.txt", str(meta["raw_answer"]))
+        rest = {k: v for k, v in meta.items() if k not in ("prompt", "raw_answer")}
+        self.session.save_json(f"{folder}/exchange.json", json.loads(json.dumps(rest, default=str)))
 
     def _resave_on_demand(self) -> None:
         """Selection lifted more rollouts: store the grown tracking and depth outputs too."""
