@@ -448,6 +448,10 @@ def trial_from_session(session, *, sandbox: Any = None) -> Trial:
     if world is None and session.latest_record("observation", "done") is not None:
         observation = session.load_output("observation")
     trial = Trial(config, world=world, observation=observation, sandbox=sandbox)
+    if world is None:  # an imported scene: its rollout videos / depth files backends (import/rollouts.json)
+        from emboalign_viz.import_cli import restore_import_backends
+
+        restore_import_backends(session, trial)
     if world is not None and "sim_private" in session.manifest.get("eval_only", []):
         try:
             from pipeline.sim import SimPrivate  # type: ignore[attr-defined]

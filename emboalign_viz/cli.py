@@ -116,6 +116,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="verdict source (default: simulated-controller for a loopback host, else real-robot)")
     p.add_argument("--json", action="store_true", help="end with one JSON object on the last stdout line")
 
+    p = sub.add_parser("import", help="make a session from a real RGB-D scene on disk (docs/import.md)")
+    p.add_argument("--rgb", type=Path, required=True, help="RGB image (PNG or JPEG)")
+    p.add_argument("--depth", type=Path, required=True, help="depth image registered to the RGB pixels")
+    p.add_argument("--depth-format", choices=("png-mm", "npy-m", "raw-u16-mm"), default="png-mm",
+                   help="png-mm: 16-bit PNG in mm (default); npy-m: float .npy in metres; raw-u16-mm: needs --size")
+    p.add_argument("--size", default=None, help="WIDTHxHEIGHT of raw depth, e.g. 640x480")
+    p.add_argument("--intrinsics", type=Path, required=True, help="3x3 K as text or JSON (K, or fx fy cx cy)")
+    p.add_argument("--extrinsics", type=Path, default=None,
+                   help="4x4 camera-to-robot-base matrix (text or JSON); without it the session is camera-framed")
+    p.add_argument("--instruction", required=True, help="the language instruction")
+    p.add_argument("--rollouts", type=Path, default=None, help="folder of rollout videos (mp4/avi/webm/mov)")
+    p.add_argument("--rollout-depth", type=Path, default=None,
+                   help="folder of per-rollout depth (a folder of per-frame .npy/.png or one (T,H,W) .npy each)")
+    p.add_argument("--frames", type=int, default=None, help="frames per rollout T after resampling (default 48)")
+    p.add_argument("--masks", type=Path, nargs="+", action="extend", default=[],
+                   help="instance masks: label PNGs (integer ids) or one binary PNG per object (name = stem)")
+    p.add_argument("--constraints", type=Path, default=None, help="a constraint program (.py) or ReKep folder")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--store", type=Path, default=None)
+    p.add_argument("--json", action="store_true", help="end with one JSON object on the last stdout line")
+
     p = sub.add_parser("session", help="sessions on disk")
     ssub = p.add_subparsers(dest="session", required=True)
     s = ssub.add_parser("validate", help="check a session directory against the schema")
@@ -307,13 +328,27 @@ def cmd_dispatch(args) -> int:
     return 0 if result["outcome"] == "completed" else 1
 
 
+def cmd_import(args) -> int:
+    from emboalign_viz.import_cli import format_import, import_scene
+
+    result = import_scene(rgb=args.rgb, depth=args.depth, intrinsics=args.intrinsics, instruction=args.instruction,
+                          depth_format=args.depth_format, size=args.size, extrinsics=args.extrinsics,
+                          rollouts=args.rollouts, rollout_depth=args.rollout_depth, masks=args.masks,
+                          constraints=args.constraints, store=args.store, frames=args.frames, seed=args.seed,
+                          quiet_progress=False)
+    sys.stdout.write(format_import(result) + "\n")
+    if args.json:
+        _print_json(result)
+    return 1 if result["errors"] else 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session,
                 "report": cmd_report, "demo": cmd_app, "open": cmd_app, "app": cmd_app,
-                "robot-sim": cmd_robot_sim, "dispatch": cmd_dispatch}
+                "robot-sim": cmd_robot_sim, "dispatch": cmd_dispatch, "import": cmd_import}
     from emboalign_viz.schema import SessionError
 
     try:

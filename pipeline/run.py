@@ -282,6 +282,11 @@ class Trial:
         return rec
 
     @property
+    def vlm_metadata(self) -> dict[str, Any]:
+        """How the newest VLM-written program came about (prompt, raw answer, model, parse errors, ...)."""
+        return dict(self._vlm_meta)
+
+    @property
     def program(self) -> ConstraintProgram | None:
         return self.outputs.get("constraints")
 
@@ -504,6 +509,9 @@ class Trial:
             f"s_vis {np.min(plaus.s_vis):.4f}..{np.max(plaus.s_vis):.4f}")
 
     def _order(self) -> list[int]:
+        """Rollouts by s_vis (most plausible first); by index when plausibility has not run."""
+        if self.outputs.get("plausibility") is None:
+            return list(range(self.outputs["rollouts"].count))
         s = self.outputs["plausibility"].plausibility.s_vis
         return [int(i) for i in np.argsort(s, kind="stable")]
 
