@@ -448,6 +448,13 @@ def trial_from_session(session, *, sandbox: Any = None) -> Trial:
     if world is None and session.latest_record("observation", "done") is not None:
         observation = session.load_output("observation")
     trial = Trial(config, world=world, observation=observation, sandbox=sandbox)
+    if session.backends:  # the backends the session was run with (loaded when a stage needs them)
+        from pipeline.backends import BackendChoice, apply_choice
+
+        try:
+            apply_choice(trial, BackendChoice.from_dict(session.backends))
+        except ValueError as e:
+            raise SessionError(f"{session.path / 'manifest.json'}: backends: {e}")
     if world is None:  # an imported scene: its rollout videos / depth files backends (import/rollouts.json)
         from emboalign_viz.import_cli import restore_import_backends
 

@@ -31,6 +31,33 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="scoped: goal/path as written (default); uniform: Eq. 2 literally")
     p.add_argument("--program", type=Path, default=None, help="a constraint program (.py) or ReKep folder to use")
     p.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd")
+    add_backend_options(p)
+
+
+def add_backend_options(p: argparse.ArgumentParser) -> None:
+    """--plausibility / --tracker / --depth / --video / --vlm / --device (pipeline/backends.py)."""
+    g = p.add_argument_group("backends", "which backend runs a stage (default: the embedded one); "
+                                         "see docs/models.md")
+    g.add_argument("--plausibility", default=None, metavar="NAME", help="embedded | vjepa2[:CHECKPOINT]")
+    g.add_argument("--tracker", default=None, metavar="NAME", help="embedded | cotracker3[:REPO_DIR] (CC BY-NC)")
+    g.add_argument("--depth", default=None, metavar="NAME",
+                   help="embedded | depth-anything[:CHECKPOINT] | files:DIR | command:TEMPLATE")
+    g.add_argument("--video", default=None, metavar="NAME", help="embedded | folder:DIR | wan[:MODEL_DIR] | command:TEMPLATE")
+    g.add_argument("--vlm", default=None, metavar="NAME", help="embedded | openai[:MODEL] (EMBOALIGN_VLM_* env)")
+    g.add_argument("--device", default=None, help="torch device of the real backends (default cpu)")
+
+
+def backend_choice_from_args(args):
+    """The BackendChoice the flags ask for (UsageError on a bad name)."""
+    from pipeline.backends import BackendChoice
+
+    picked = {k: getattr(args, a) for k, a in (("plausibility", "plausibility"), ("tracking", "tracker"),
+                                                ("depth", "depth"), ("video", "video"), ("vlm", "vlm"),
+                                                ("device", "device")) if getattr(args, a, None)}
+    try:
+        return BackendChoice(**picked).validate()
+    except ValueError as e:
+        raise UsageError(str(e))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -167,7 +194,7 @@ def cmd_run(args) -> int:
 
     cfg = config_from_args(args)
     summary = run_headless(cfg, store=args.store, program=args.program, rerun=not args.no_rerun,
-                           quiet_progress=False)
+                           quiet_progress=False, backends=backend_choice_from_args(args))
     sys.stdout.write(format_summary(summary) + "\n")
     if args.json:
         _print_json(summary)

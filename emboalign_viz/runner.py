@@ -274,6 +274,7 @@ def run_headless(
     tags: tuple[str, ...] = (),
     quiet_progress: bool = True,
     trial_hook=None,
+    backends=None,
 ) -> dict[str, Any]:
     """Run every stage on the embedded tabletop, store the session, return the summary.
 
@@ -285,6 +286,7 @@ def run_headless(
         tags: session tags, e.g. ("benchmark",).
         quiet_progress: no progress on stderr.
         trial_hook: called with the Trial after the run and before it closes (benchmarks use it).
+        backends: a `pipeline.backends.BackendChoice` (None: the embedded backends); stored in the session.
     """
     from emboalign_viz.store import SessionStore
     from pipeline.sim import make_world
@@ -299,6 +301,11 @@ def run_headless(
     rec = open_recording(session) if rerun else None
     progress = TerminalProgress(quiet=quiet_progress)
     trial = Trial(config, world=world)
+    if backends is not None and not backends.is_embedded:
+        from pipeline.backends import apply_choice
+
+        apply_choice(trial, backends)
+        session.set_backends(backends.to_dict())
     recorder = SessionRecorder(trial, session, rec, None if quiet_progress else progress)
     trial.on_record = recorder
     result: dict[str, Any]

@@ -103,6 +103,7 @@ MANIFEST_SCHEMA: dict[str, Any] = {
         "tags": {"type": "array", "items": {"type": "string"}},
         "config": {"type": "object"},
         "config_initial": {"type": "object"},
+        "backends": {"type": "object"},
         "camera_framed": {"type": "boolean"},
         "stages": {
             "type": "object",

@@ -252,6 +252,16 @@ class Session:
         self.manifest["config"] = config.to_dict()
         self._write_manifest()
 
+    def set_backends(self, choice: dict[str, str]) -> None:
+        """Store which backend runs each stage (`pipeline.backends.BackendChoice.to_dict()`)."""
+        self.manifest["backends"] = dict(choice)
+        self._write_manifest()
+
+    @property
+    def backends(self) -> dict[str, str]:
+        """The stored backend choice ({} when every stage used its embedded backend)."""
+        return dict(self.manifest.get("backends") or {})
+
     def _write_manifest(self) -> None:
         atomic_write_json(self.path / MANIFEST, self.manifest)
 
