@@ -164,6 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--store", type=Path, default=None)
     p.add_argument("--json", action="store_true", help="end with one JSON object on the last stdout line")
 
+    p = sub.add_parser("gpu-check", help="run each real model backend on a GPU and print throughput "
+                                         "(skips cleanly without a GPU)", add_help=False)
+    p.add_argument("gpu_args", nargs=argparse.REMAINDER, help="options of emboalign_viz/gpu_check.py (--help)")
+
     p = sub.add_parser("session", help="sessions on disk")
     ssub = p.add_subparsers(dest="session", required=True)
     s = ssub.add_parser("validate", help="check a session directory against the schema")
@@ -371,6 +375,11 @@ def cmd_import(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["gpu-check"]:  # its options are gpu_check.py's own (argparse would eat --help)
+        from emboalign_viz.gpu_check import main as gpu_main
+
+        return gpu_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session,

@@ -135,7 +135,7 @@ def _video(value: str, device: str) -> Lazy:
         from pipeline import video_generation as vg
 
         if kind == "command":
-            return vg.ExternalCommandVideos(vg.ExternalVideoConfig(command=arg))
+            return vg.ExternalCommandVideos(vg.ExternalVideosConfig(command=arg))
         cfg = vg.WanI2VConfig(device=device, **({"model_id": arg} if arg else {}))
         return vg.WanI2VGenerator(cfg)
     return Lazy(value, build)

@@ -13,6 +13,7 @@ stage so that the tool can store and log it.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import time
 from dataclasses import dataclass, replace
@@ -548,7 +549,14 @@ class Trial:
             return got
         tr2 = self._ensure_tracked(i, ctx.sub(0, 0.5))
         obs: Observation = self.outputs["observation"]
-        d_hat = self.backends.depth.estimate(self.outputs["rollouts"].rollouts[i], ctx.sub(0.5, 0.8))
+        estimate = self.backends.depth.estimate
+        rollout = self.outputs["rollouts"].rollouts[i]
+        if "reference_depth" in inspect.signature(estimate).parameters:
+            # A relative (inverse) depth model calibrates itself on the observation's depth at frame 0
+            # and ties the frames together; the affine fit below is then close to the identity.
+            d_hat = estimate(rollout, ctx.sub(0.5, 0.8), reference_depth=obs.depth)
+        else:
+            d_hat = estimate(rollout, ctx.sub(0.5, 0.8))
         fit = fit_affine(d_hat[0], obs.depth)
         tr3 = lift(tr2, d_hat, fit, obs.camera, backend=self.backends.depth.name)
         calibrated = fit.alpha * d_hat + fit.beta

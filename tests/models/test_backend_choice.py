@@ -68,3 +68,25 @@ def test_run_refuses_an_unknown_backend_name(capsys):
 
     assert main(["run", "--plausibility", "bogus", "--n", "2", "--frames", "8"]) == 2
     assert "--plausibility: unknown backend 'bogus'" in capsys.readouterr().err
+
+
+def test_depth_anything_through_the_stage_graph_calibrates_on_the_observation(transformers, tmp_path):
+    """--depth depth-anything:PATH: the lifted tracks come from the model, calibrated at frame 0."""
+    import numpy as np
+
+    torch.manual_seed(0)
+    bb = transformers.Dinov2Config(image_size=56, patch_size=14, hidden_size=32, num_hidden_layers=4,
+                                   num_attention_heads=2, intermediate_size=64, out_indices=[1, 2, 3, 4],
+                                   reshape_hidden_states=False)
+    cfg = transformers.DepthAnythingConfig(backbone_config=bb, patch_size=14, reassemble_hidden_size=32,
+                                           neck_hidden_sizes=[8, 16, 32, 64], fusion_hidden_size=16, head_hidden_size=8)
+    transformers.DepthAnythingForDepthEstimation(cfg).eval().save_pretrained(tmp_path / "da-tiny")
+    name = f"depth-anything:{tmp_path / 'da-tiny'}"
+    with Trial(SMALL) as trial:
+        apply_choice(trial, BackendChoice(depth=name))
+        for stage in ("observation", "keypoints", "rollouts", "plausibility", "tracking", "depth"):
+            rec = trial.run_stage(stage)
+            assert rec.state == "done", rec
+        assert trial.records["depth"].backend == name
+        tr3 = trial.outputs["depth"].tracks[0]
+        assert tr3.backend == name and np.isfinite(tr3.xyz[0]).all()
