@@ -68,8 +68,8 @@ def _chromium() -> str | None:
 
 
 @pytest.fixture(scope="session")
-def browser_context_factory():
-    """A function opening a fresh persistent Chromium context (own profile dir); closed at the end."""
+def _playwright():
+    """Playwright and the Chromium executable, started once for the session."""
     in_ci = os.environ.get("CI", "").lower() == "true"
     try:
         from playwright.sync_api import sync_playwright
@@ -81,6 +81,18 @@ def browser_context_factory():
         msg = "no chromium at /usr/bin/chromium (apt-get install -y chromium)"
         pytest.fail(msg) if in_ci else pytest.skip(msg)
     pw = sync_playwright().start()
+    yield pw, exe
+    pw.stop()
+
+
+@pytest.fixture
+def browser_context_factory(_playwright):
+    """A function opening a fresh persistent Chromium context (own profile dir).
+
+    Every context a test opened is closed when the test ends: a page left open keeps drawing the 3D
+    scene in software WebGL and takes the CPU from every later test.
+    """
+    pw, exe = _playwright
     contexts = []
     dirs = []
 
@@ -99,7 +111,6 @@ def browser_context_factory():
             c.close()
         except Exception:
             pass
-    pw.stop()
     for d in dirs:
         shutil.rmtree(d, ignore_errors=True)
 
