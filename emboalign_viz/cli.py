@@ -34,16 +34,18 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     add_backend_options(p)
 
 
-def add_backend_options(p: argparse.ArgumentParser) -> None:
+def add_backend_options(p: argparse.ArgumentParser, depth_flag: str = "--depth") -> None:
     """--plausibility / --tracker / --depth / --video / --vlm / --device (pipeline/backends.py)."""
     g = p.add_argument_group("backends", "which backend runs a stage (default: the embedded one); "
                                          "see docs/models.md")
     g.add_argument("--plausibility", default=None, metavar="NAME", help="embedded | vjepa2[:CHECKPOINT]")
     g.add_argument("--tracker", default=None, metavar="NAME", help="embedded | cotracker3[:REPO_DIR] (CC BY-NC)")
-    g.add_argument("--depth", default=None, metavar="NAME",
+    g.add_argument(depth_flag, dest="depth_backend", default=None, metavar="NAME",
                    help="embedded | depth-anything[:CHECKPOINT] | files:DIR | command:TEMPLATE")
     g.add_argument("--video", default=None, metavar="NAME", help="embedded | folder:DIR | wan[:MODEL_DIR] | command:TEMPLATE")
     g.add_argument("--vlm", default=None, metavar="NAME", help="embedded | openai[:MODEL] (EMBOALIGN_VLM_* env)")
+    g.add_argument("--grasp", default=None, metavar="NAME",
+                   help="embedded (antipodal) | contact-graspnet:MODULE:FUNCTION (a hand-installed predictor)")
     g.add_argument("--device", default=None, help="torch device of the real backends (default cpu)")
 
 
@@ -52,8 +54,8 @@ def backend_choice_from_args(args):
     from pipeline.backends import BackendChoice
 
     picked = {k: getattr(args, a) for k, a in (("plausibility", "plausibility"), ("tracking", "tracker"),
-                                                ("depth", "depth"), ("video", "video"), ("vlm", "vlm"),
-                                                ("device", "device")) if getattr(args, a, None)}
+                                                ("depth", "depth_backend"), ("video", "video"), ("vlm", "vlm"),
+                                                ("grasp", "grasp"), ("device", "device")) if getattr(args, a, None)}
     try:
         return BackendChoice(**picked).validate()
     except ValueError as e:
@@ -160,9 +162,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--masks", type=Path, nargs="+", action="extend", default=[],
                    help="instance masks: label PNGs (integer ids) or one binary PNG per object (name = stem)")
     p.add_argument("--constraints", type=Path, default=None, help="a constraint program (.py) or ReKep folder")
+    p.add_argument("--sam", type=Path, default=None, metavar="PROMPTS.json",
+                   help='masks from SAM / SAM2 prompted by [{"name", "box" | "points"}] (instead of --masks)')
+    p.add_argument("--sam-checkpoint", default=None, help="SAM / SAM2 weights: local folder or HF cache id")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--store", type=Path, default=None)
     p.add_argument("--json", action="store_true", help="end with one JSON object on the last stdout line")
+    add_backend_options(p, depth_flag="--depth-backend")  # --depth is the observation's depth file here
 
     p = sub.add_parser("gpu-check", help="run each real model backend on a GPU and print throughput "
                                          "(skips cleanly without a GPU)", add_help=False)
@@ -366,7 +372,8 @@ def cmd_import(args) -> int:
                           depth_format=args.depth_format, size=args.size, extrinsics=args.extrinsics,
                           rollouts=args.rollouts, rollout_depth=args.rollout_depth, masks=args.masks,
                           constraints=args.constraints, store=args.store, frames=args.frames, seed=args.seed,
-                          quiet_progress=False)
+                          quiet_progress=False, sam_prompts=args.sam, sam_checkpoint=args.sam_checkpoint,
+                          backends=backend_choice_from_args(args))
     sys.stdout.write(format_import(result) + "\n")
     if args.json:
         _print_json(result)

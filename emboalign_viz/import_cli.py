@@ -41,6 +41,10 @@ def import_scene(
     frames: int | None = None,
     seed: int = 0,
     quiet_progress: bool = True,
+    sam_prompts: str | Path | None = None,
+    sam_checkpoint: str | None = None,
+    backends=None,
+    sam_model=None,
 ) -> dict[str, Any]:
     """Import a scene into a new session and return the summary that ``--json`` prints.
 
@@ -53,6 +57,11 @@ def import_scene(
         store: the session store (default ./sessions or $EMBOALIGN_SESSIONS).
         frames: T, frames per rollout after resampling (default `PipelineConfig.n_frames`).
         seed: the trial's seed.
+        sam_prompts: a JSON file of SAM / SAM2 prompts, `[{"name": ..., "box": [u0, v0, u1, v1]} or
+            {"name": ..., "points": [[u, v], ...], "labels": [1, ...]}]`: the masks come from SAM
+            (`pipeline.segmentation`) instead of `masks`; sam_checkpoint: its weights (local path / HF cache).
+        backends: a `pipeline.backends.BackendChoice` for the later stages, stored in the session.
+        sam_model: an already built SAM model (tests).
 
     Raises:
         SceneImportError (a ValueError) naming the file, the field and the fix, before any session exists.
@@ -69,6 +78,11 @@ def import_scene(
                        extrinsics=extrinsics, masks=masks)
     obs = scene.observation
     H, W = obs.rgb.shape[:2]
+    sam_backend = None
+    if sam_prompts is not None:
+        if masks:
+            raise SceneImportError(sam_prompts, "sam prompts", "give either --masks or --sam, not both")
+        obs, sam_backend = _sam_masks(obs, Path(sam_prompts), sam_checkpoint, sam_model)
 
     videos = probes = depth_backend = None
     if rollouts is not None:
@@ -99,6 +113,8 @@ def import_scene(
     session = store_obj.create(cfg, obs.instruction, tags=("imported",), task=None)
     if scene.camera_framed:
         session.set_camera_framed(True)
+    if backends is not None and not backends.is_embedded:
+        session.set_backends(backends.to_dict())
     session.save_json(SCENE_JSON, {
         "rgb": str(Path(rgb).resolve()), "depth": str(Path(depth).resolve()), "depth_format": depth_format,
         "intrinsics": str(Path(intrinsics).resolve()),
@@ -106,6 +122,8 @@ def import_scene(
         "camera_framed": scene.camera_framed, "masks": [str(Path(m).resolve()) for m in masks],
         "instance_names": {str(k): v for k, v in obs.instance_names.items()},
         "constraints": None if constraints is None else str(Path(constraints).resolve()),
+        "sam_prompts": None if sam_prompts is None else str(Path(sam_prompts).resolve()),
+        "masks_backend": sam_backend or ("files" if masks else None),
     })
 
     progress = TerminalProgress(quiet=quiet_progress)
@@ -114,6 +132,17 @@ def import_scene(
         trial.backends.video = videos
     if depth_backend is not None:
         trial.backends.depth = depth_backend
+    if backends is not None and not backends.is_embedded:
+        from dataclasses import replace as _replace
+
+        from pipeline.backends import apply_choice
+
+        apply_choice(trial, _replace(backends, **({"video": "embedded"} if videos is not None else {}),
+                                     **({"depth": "embedded"} if depth_backend is not None else {})))
+        if videos is not None:
+            trial.backends.video = videos
+        if depth_backend is not None:
+            trial.backends.depth = depth_backend
     trial.on_record = SessionRecorder(trial, session, None, None if quiet_progress else progress)
     errors: list[str] = []
     try:
@@ -200,3 +229,37 @@ def format_import(result: dict[str, Any]) -> str:
     for e in result["errors"]:
         lines.append(f"error     {e}")
     return "\n".join(lines)
+
+
+def _sam_masks(obs, prompts_file: Path, checkpoint: str | None, model=None):
+    """The observation with instance masks from SAM / SAM2 prompted as the JSON file says."""
+    import json
+    from dataclasses import replace as _replace
+
+    from pipeline.segmentation import MaskPrompt, SamSegmenter, SegmentationConfig
+
+    try:
+        items = json.loads(prompts_file.read_text())
+    except (OSError, ValueError) as e:
+        raise SceneImportError(prompts_file, "sam prompts", f"unreadable JSON ({e})")
+    if not isinstance(items, list) or not items:
+        raise SceneImportError(prompts_file, "sam prompts", "expected a non-empty list of {name, box | points}")
+    prompts = []
+    for k, it in enumerate(items):
+        if not isinstance(it, dict) or not isinstance(it.get("name"), str) or not ("box" in it or "points" in it):
+            raise SceneImportError(prompts_file, f"[{k}]", 'expected {"name": str, "box": [u0,v0,u1,v1]} '
+                                                            'or {"name": str, "points": [[u, v], ...]}')
+        try:
+            prompts.append(MaskPrompt(
+                name=it["name"], box=tuple(float(x) for x in it["box"]) if it.get("box") is not None else None,
+                points=tuple((float(u), float(v)) for u, v in it.get("points", ())),
+                labels=tuple(int(x) for x in it.get("labels", ()))))
+        except (TypeError, ValueError) as e:
+            raise SceneImportError(prompts_file, f"[{k}]", f"numbers expected ({e})")
+    cfg = SegmentationConfig(**({"checkpoint": checkpoint} if checkpoint else {}))
+    try:
+        seg = SamSegmenter(cfg, model=model).segment(obs.rgb, prompts)
+    except ValueError as e:
+        raise SceneImportError(prompts_file, "sam prompts", str(e))
+    names = {int(i): str(n) for i, n in seg.instance_names.items()}
+    return _replace(obs, instance_masks=seg.instance_masks, instance_names=names), seg.backend

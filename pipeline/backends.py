@@ -12,6 +12,7 @@ never waits for a model; their names come from the choice, so the stage bar show
 | depth | `embedded`, `depth-anything[:CHECKPOINT]`, `files:DIR`, `command:TEMPLATE` |
 | video | `embedded`, `folder:DIR`, `wan[:MODEL_DIR]`, `command:TEMPLATE` |
 | vlm | `embedded`, `openai[:MODEL]` (base URL and key from the environment, see pipeline/vlm.py) |
+| grasp | `embedded` (the antipodal sampler), `contact-graspnet:MODULE:FUNCTION` (pipeline/grasp_external.py) |
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Callable
 
-STAGES_WITH_CHOICE = ("plausibility", "tracking", "depth", "video", "vlm")
+STAGES_WITH_CHOICE = ("plausibility", "tracking", "depth", "video", "vlm", "grasp")
 _FIELD = {"plausibility": "plausibility", "tracking": "tracker", "depth": "depth", "video": "video", "vlm": "vlm"}
 KINDS = {
     "plausibility": ("embedded", "vjepa2"),
@@ -27,6 +28,7 @@ KINDS = {
     "depth": ("embedded", "depth-anything", "files", "command"),
     "video": ("embedded", "folder", "wan", "command"),
     "vlm": ("embedded", "openai"),
+    "grasp": ("embedded", "contact-graspnet"),
 }
 
 
@@ -39,6 +41,7 @@ class BackendChoice:
     depth: str = "embedded"
     video: str = "embedded"
     vlm: str = "embedded"
+    grasp: str = "embedded"
     device: str = "cpu"
 
     def validate(self) -> "BackendChoice":
@@ -48,7 +51,7 @@ class BackendChoice:
             if kind not in KINDS[stage]:
                 raise ValueError(f"--{stage}: unknown backend {value!r}; expected one of "
                                  + ", ".join(f"{k}[:...]" if k != "embedded" else k for k in KINDS[stage]))
-            if kind in ("files", "folder", "command") and not arg:
+            if kind in ("files", "folder", "command", "contact-graspnet") and not arg:
                 raise ValueError(f"--{stage}: {kind} needs a value, e.g. {kind}:PATH")
         return self
 
@@ -151,6 +154,16 @@ def _vlm(value: str) -> Lazy:
     return Lazy(value, build)
 
 
+def _grasp(value: str) -> Lazy:
+    _, _, entry = value.partition(":")
+
+    def build():
+        from pipeline.grasp_external import ContactGraspNetAdapter, ContactGraspNetConfig
+
+        return ContactGraspNetAdapter(ContactGraspNetConfig(entry_point=entry))
+    return Lazy(value, build)
+
+
 def apply_choice(trial, choice: BackendChoice) -> None:
     """Put the chosen backends into `trial.backends` (the embedded ones stay where "embedded")."""
     choice.validate()
@@ -167,4 +180,6 @@ def apply_choice(trial, choice: BackendChoice) -> None:
         changes["video"] = _video(choice.video, choice.device)
     if choice.vlm != "embedded":
         changes["vlm"] = _vlm(choice.vlm)
+    if choice.grasp != "embedded":
+        changes["grasp"] = _grasp(choice.grasp)
     trial.backends = replace(b, **changes)

@@ -90,3 +90,16 @@ def test_depth_anything_through_the_stage_graph_calibrates_on_the_observation(tr
         assert trial.records["depth"].backend == name
         tr3 = trial.outputs["depth"].tracks[0]
         assert tr3.backend == name and np.isfinite(tr3.xyz[0]).all()
+
+
+def test_a_grasp_predictor_by_entry_point(tmp_path):
+    """--grasp contact-graspnet:FILE:FUNCTION loads a hand-installed predictor through the adapter."""
+    pred = tmp_path / "my_cgn.py"
+    pred.write_text("def predict(points):\n    raise RuntimeError('called')\n")
+    choice = BackendChoice(grasp=f"contact-graspnet:{pred}:predict").validate()
+    with Trial(SMALL) as trial:
+        apply_choice(trial, choice)
+        assert trial.backends.grasp.name == f"contact-graspnet:{pred}:predict"
+        assert trial.backends.names["grasp"] == choice.grasp
+    with pytest.raises(ValueError, match="contact-graspnet needs a value"):
+        BackendChoice(grasp="contact-graspnet").validate()
