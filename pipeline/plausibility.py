@@ -35,6 +35,19 @@ class PlausibilityBackend(Protocol):
         ...
 
 
+def anchor_indices(num_frames: int, context: int, predict: int, stride: int, who: str = "plausibility") -> np.ndarray:
+    """(S,) anchors s of Eq. 3 (the last of C context frames, 0-based) of a T-frame rollout, every backend's rule.
+
+    Anchor s predicts frames s+1 .. s+M from frames s-C+1 .. s; anchors start at C-1, step by `stride`.
+    """
+    if num_frames < context + predict:
+        raise ValueError(
+            f"{who}: rollouts need at least C + M = {context + predict} frames, got T = {num_frames}; "
+            "lower the context / predict frames of its config."
+        )
+    return np.arange(context - 1, num_frames - predict, stride, dtype=np.int64)
+
+
 def cosine_discrepancy(z_pred: np.ndarray | torch.Tensor, z_obs: np.ndarray | torch.Tensor) -> np.ndarray:
     """1 - cos(z_pred, z_obs) over the last axis (the summand of Eq. 3).
 
@@ -134,13 +147,8 @@ class EmbeddedPlausibility:
 
     def anchors(self, num_frames: int) -> np.ndarray:
         """(S,) anchor frame indices s (the last context frame, 0-based) for a rollout of T frames."""
-        C, M = self.config.context, self.config.predict
-        if num_frames < C + M:
-            raise ValueError(
-                f"EmbeddedPlausibility: rollouts need at least C + M = {C + M} frames, got T = {num_frames}; "
-                "lower EmbeddedPlausibilityConfig.context / predict."
-            )
-        return np.arange(C - 1, num_frames - M, self.config.stride, dtype=np.int64)
+        return anchor_indices(num_frames, self.config.context, self.config.predict, self.config.stride,
+                              who="EmbeddedPlausibility")
 
     def encode(self, frames: np.ndarray) -> torch.Tensor:
         """Per-frame features (T, D) float32 of (T, H, W, 3) uint8 frames."""

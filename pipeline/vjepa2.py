@@ -43,6 +43,7 @@ from pipeline.plausibility import (
     PlausibilityBackend,
     cosine_discrepancy,
 )
+from pipeline.plausibility import anchor_indices as _anchor_indices
 from pipeline.types import Plausibility, RolloutSet
 
 DEFAULT_CHECKPOINT = "facebook/vjepa2-vitl-fpc64-256"
@@ -138,13 +139,8 @@ def preprocess_video(
 
 
 def anchor_indices(num_frames: int, context: int, predict: int, stride: int) -> np.ndarray:
-    """(S,) anchors (last context frame, 0-based) of a T-frame rollout; the embedded backend's rule."""
-    if num_frames < context + predict:
-        raise ValueError(
-            f"VJEPA2Plausibility: rollouts need at least C + M = {context + predict} frames, got T = {num_frames}; "
-            "lower VJEPA2PlausibilityConfig.context / predict."
-        )
-    return np.arange(context - 1, num_frames - predict, stride, dtype=np.int64)
+    """(S,) anchors (last context frame, 0-based) of a T-frame rollout: `pipeline.plausibility.anchor_indices`."""
+    return _anchor_indices(num_frames, context, predict, stride, who="VJEPA2Plausibility")
 
 
 def anchor_discrepancy(z_pred: torch.Tensor, z_target: torch.Tensor, layernorm_target: bool = True) -> np.ndarray:
