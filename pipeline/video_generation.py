@@ -49,25 +49,25 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 # ----------------------------------------------------------------------------------------------
 
 
+def fit_to_observation(frames: np.ndarray, t: int, height: int, width: int) -> np.ndarray:
+    """(F, h, w, 3) generated frames -> (t, height, width, 3): the rule every video backend shares
+    (`pipeline.video_backends.resample_plan`: evenly spaced frames, centre crop to the observation's
+    aspect, then resize)."""
+    from pipeline.video_backends import apply_plan, resample_plan
+
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or len(frames) < 1:
+        raise ValueError(f"frames should have shape (F, H, W, 3) with F >= 1, got {frames.shape}.")
+    plan = resample_plan(len(frames), (frames.shape[2], frames.shape[1]), t, (width, height))
+    return apply_plan(frames, plan)
+
+
 def resample_frames(frames: np.ndarray, t: int) -> np.ndarray:
     """(F, H, W, 3) -> (t, H, W, 3): frames at t evenly spaced times over the clip (nearest frame)."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or len(frames) < 1:
         raise ValueError(f"frames should have shape (F, H, W, 3) with F >= 1, got {frames.shape}.")
-    if t < 1:
-        raise ValueError(f"t should be >= 1, got {t}.")
-    idx = np.rint(np.linspace(0, len(frames) - 1, t)).astype(int)
-    return frames[idx]
-
-
-def resize_frames(frames: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(T, h, w, 3) uint8 -> (T, height, width, 3) uint8 (area filter down, cubic up)."""
-    frames = np.asarray(frames)
-    if frames.shape[1:3] == (height, width):
-        return np.ascontiguousarray(frames)
-    down = frames.shape[1] * frames.shape[2] > height * width
-    interp = cv2.INTER_AREA if down else cv2.INTER_CUBIC
-    return np.stack([cv2.resize(f, (width, height), interpolation=interp) for f in frames])
+    return fit_to_observation(frames, t, frames.shape[1], frames.shape[2])
 
 
 def to_uint8(frames: np.ndarray) -> np.ndarray:
@@ -245,7 +245,7 @@ class WanI2VGenerator:
                 callback_on_step_end=on_step,
             )
             video = to_uint8(np.asarray(out.frames[0]))
-            frames = resize_frames(resample_frames(video, t), H, W)
+            frames = fit_to_observation(video, t, H, W)
             rollouts.append(make_rollout(i, frames, _resampled_fps(cfg.native_fps, len(video), t), self.name))
         ctx.progress(1.0, f"{n} rollouts generated at {w}x{h}, {num_frames} frames each")
         return RolloutSet(rollouts=tuple(rollouts), backend=self.name, seed=int(seed))
@@ -343,7 +343,7 @@ class ExternalCommandVideos:
                 except ValueError as e:
                     raise ExternalCommandError(f"{self.name}: {e}") from e
                 native = cfg.fps or fps or 10.0
-                frames = resize_frames(resample_frames(video, t), H, W)
+                frames = fit_to_observation(video, t, H, W)
                 rollouts.append(make_rollout(i, frames, _resampled_fps(native, len(video), t), self.name))
                 ctx.progress(0.9 + 0.1 * (i + 1) / n, f"read {p.name}")
         return RolloutSet(rollouts=tuple(rollouts), backend=self.name, seed=int(seed))

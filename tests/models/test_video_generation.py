@@ -65,6 +65,19 @@ def test_generation_size_keeps_aspect_near_max_area() -> None:
         generation_size(240, 320, WanI2VConfig(height=100), 16)
 
 
+def test_generated_frames_fit_the_observation_like_folder_videos() -> None:
+    """A 2:1 clip becomes a 4:3 observation by a centre crop (no stretch), the FolderVideos rule."""
+    from pipeline.video_backends import apply_plan, resample_plan
+    from pipeline.video_generation import fit_to_observation
+
+    clip = np.zeros((9, 100, 200, 3), np.uint8)
+    clip[:, :, :33] = 255  # a white band on the left: cropped away
+    clip[:, :, 100] = 128
+    out = fit_to_observation(clip, 5, 60, 80)
+    assert out.shape == (5, 60, 80, 3) and out[:, :, 0].max() < 255
+    np.testing.assert_array_equal(out, apply_plan(clip, resample_plan(9, (200, 100), 5, (80, 60))))
+
+
 def test_resample_frames_spans_the_clip() -> None:
     clip = np.arange(81)[:, None, None, None] * np.ones((1, 2, 2, 3), np.uint8)
     out = resample_frames(clip, 5)
