@@ -9,6 +9,9 @@ pose (tool 0). Several instances run side by side on 127.0.0.2, 127.0.0.3, ... w
 Simplifications: constant-velocity joint profiles (no acceleration phase; `a`, `cp`, `aheadtime`,
 `gain` are checked for range and otherwise ignored); user/tool frames other than 0 are identity;
 PowerOn is immediate.
+
+The argument checks of the commands live in `_sim_args`, the motion model (queued commands, joint paths,
+MovL sampling) in `_sim_motion`; this module keeps the controller, its servers and `robot_sim_main`.
 """
 
 from __future__ import annotations
@@ -21,13 +24,24 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
+from ._sim_args import (
+    MOV_OPTS,
+    MOVL_OPTS,
+    SERVO_OPTS,
+    CmdError,
+    check_no_args,
+    format_values,
+    parse_io,
+    parse_options,
+    parse_positional,
+    parse_target,
+)
+from ._sim_motion import MotionAlarm, MotionSegment, QueuedCommand, joint_segment, movl_segment
 from .frames import T_to_dobot_pose, dobot_pose_to_T
 from .protocol import (
     ALARM_ESTOP,
     ALARM_IK_OUT_OF_RANGE,
-    ALARM_SINGULARITY,
     ALARM_SOFTWARE_ESTOP,
     DASHBOARD_PORT,
     FEEDBACK_PORT,
@@ -40,26 +54,15 @@ from .protocol import (
     joint_limit_alarm,
     overspeed_alarm,
     pack_feedback,
-    param_error,
-    parse_number_list,
     parse_request,
 )
 
 HOME_Q_RAD = np.array([0.0, 0.4684, -1.3719, 0.0, 1.7695, 0.0])  # SRDF home
 MAX_QUEUE = 4096
-MOVL_STEP_M = 0.002  # MovL path sampling
-MOVL_STEP_RAD = np.deg2rad(1.0)
-MOVL_MAX_JUMP_RAD = 0.35  # a larger joint change between MovL samples is a singularity / branch flip
 _ALWAYS = frozenset({"robotmode", "geterrorid", "emergencystop", "stop"})
 _IN_ALARM = _ALWAYS | {"clearerror"}
 _POWERED_OFF = _IN_ALARM | {"poweron", "getangle", "getpose", "getcurrentcommandid", "gettooldo"}
 StepHook = Callable[[float, np.ndarray, int], None]
-
-
-class _CmdError(Exception):
-    def __init__(self, code: int):
-        super().__init__(code)
-        self.code = code
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,92 +84,6 @@ class SimSnapshot:
     tool_do: int  # bit0 = tool DO1
     digital_outputs: int  # bit0 = DO1
     alarms: tuple[int, ...]
-
-
-@dataclass
-class _Queued:
-    id: int
-    kind: str  # movj_joint | movj_pose | movl | servoj | tooldo | do
-    q: np.ndarray | None = None
-    T: np.ndarray | None = None  # flange target
-    v: float = 100.0  # % of max speed
-    speed_m_s: float | None = None
-    t: float = 0.0
-    io: tuple[int, int] = (0, 0)
-
-
-@dataclass
-class _Segment:
-    """Active motion: a piecewise-linear joint path qs (N, 6) reached at cumulative times ts (N,)."""
-
-    id: int
-    qs: np.ndarray
-    ts: np.ndarray
-    elapsed: float = 0.0
-
-    @property
-    def duration(self) -> float:
-        return float(self.ts[-1])
-
-    def at(self, t: float) -> np.ndarray:
-        return np.array([np.interp(t, self.ts, self.qs[:, j]) for j in range(6)])
-
-
-# (name, lo, hi, lo_inclusive, integer) per option, in documented order (the index X of -5000X/-6000X).
-_MOV_OPTS = (("user", 0, 50, True, True), ("tool", 0, 50, True, True), ("a", 0, 100, False, False),
-             ("v", 0, 100, False, False), ("cp", 0, 100, True, False))
-_MOVL_OPTS = _MOV_OPTS[:4] + (("speed", 0, 1600, False, False), ("cp", 0, 100, True, False),
-                               ("r", 0, 100, True, False))
-_SERVO_OPTS = (("t", 0.004, 3600, True, False), ("aheadtime", 20, 100, True, False),
-               ("gain", 200, 1000, True, False))
-
-
-def _num(text: str, code: int, integer: bool = False) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise _CmdError(code) from None
-    if not np.isfinite(v) or (integer and v != int(v)):
-        raise _CmdError(code)
-    return v
-
-
-def _options(req: Request, spec, skip: tuple[str, ...] = ()) -> dict[str, float]:
-    kw = req.kw()
-    names = [s[0] for s in spec]
-    if any(k not in names and k not in skip for k in kw):
-        raise _CmdError(-20000)
-    out = {}
-    for i, (name, lo, hi, lo_inc, integer) in enumerate(spec, 1):
-        if name in kw:
-            v = _num(kw[name], param_error("opt_type", i), integer)
-            if not ((v >= lo if lo_inc else v > lo) and v <= hi):
-                raise _CmdError(param_error("opt_range", i))
-            out[name] = v
-    return out
-
-
-def _positional(req: Request, counts: tuple[int, ...], ranges) -> list[float]:
-    """Positional numeric args; `ranges[i]` = (lo, hi, integer) or None."""
-    if len(req.args) not in counts:
-        raise _CmdError(-20000)
-    vals = []
-    for i, text in enumerate(req.args):
-        lo, hi, integer = ranges[i] if ranges[i] is not None else (-np.inf, np.inf, False)
-        v = _num(text, param_error("type", i + 1), integer)
-        if not lo <= v <= hi:
-            raise _CmdError(param_error("range", i + 1))
-        vals.append(v)
-    return vals
-
-
-def _no_args(req: Request) -> None:
-    if req.args or req.kwargs:
-        raise _CmdError(-20000)
-
-
-def _f(values, decimals: int = 4) -> list[str]:
-    return [f"{float(v):.{decimals}f}" for v in values]
 
 
 class SimController:
@@ -209,8 +126,8 @@ class SimController:
         self._qd = np.zeros(6)
         self._powered, self._enabled, self._estop, self._paused = bool(powered), False, False, False
         self._speed_factor = 100
-        self._queue: collections.deque[_Queued] = collections.deque()
-        self._active: _Segment | None = None
+        self._queue: collections.deque[QueuedCommand] = collections.deque()
+        self._active: MotionSegment | None = None
         self._next_id = 0
         self._current_id = 0
         self._tool_do = 0
@@ -347,9 +264,9 @@ class SimController:
         return self._speed_factor / 100.0 * v / 100.0
 
     def _joint_segment(self, cid: int, q1: np.ndarray, duration: float) -> None:
-        self._active = _Segment(cid, np.stack([self._q.copy(), q1]), np.array([0.0, max(duration, 0.0)]))
+        self._active = joint_segment(cid, self._q, q1, duration)
 
-    def _begin(self, cmd: _Queued) -> None:
+    def _begin(self, cmd: QueuedCommand) -> None:
         """Start executing a queued command (or raise the alarm it causes)."""
         self._current_id = cmd.id
         if cmd.kind == "tooldo":
@@ -384,40 +301,14 @@ class SimController:
             return
         self._joint_segment(cmd.id, q1, float(np.max(dq / (self.qd_max * self._scale(cmd.v)))))
 
-    def _begin_movl(self, cmd: _Queued) -> None:
-        T0, T1 = self.model.fk_flange(self._q), cmd.T
-        dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
-        rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
-        ang = float((rots[1] * rots[0].inv()).magnitude())
-        n = int(np.clip(max(np.ceil(dist / MOVL_STEP_M), np.ceil(ang / MOVL_STEP_RAD)), 1, 1000)) + 1
-        s = np.linspace(0.0, 1.0, n)
-        R = Slerp([0.0, 1.0], rots)(s).as_matrix()
-        qs = [self._q.copy()]
-        for k in range(1, n):
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = R[k], (1 - s[k]) * T0[:3, 3] + s[k] * T1[:3, 3]
-            r = self._ik_flange(T, qs[-1])
-            if not r.reachable:
-                self._alarm(ALARM_IK_OUT_OF_RANGE)
-                return
-            q = np.asarray(r.q, dtype=np.float64)
-            bad = self._limit_alarm(q)
-            if bad is not None:
-                self._alarm(bad)
-                return
-            if np.max(np.abs(q - qs[-1])) > MOVL_MAX_JUMP_RAD:
-                self._alarm(ALARM_SINGULARITY)
-                return
-            qs.append(q)
-        qs = np.stack(qs)
+    def _begin_movl(self, cmd: QueuedCommand) -> None:
         lin = cmd.speed_m_s if cmd.speed_m_s is not None else self.tcp_speed_max * self._scale(cmd.v)
         rot = self.qd_max[0] * (cmd.v / 100.0 if cmd.speed_m_s is not None else self._scale(cmd.v))
-        seg = np.maximum.reduce([
-            np.full(n - 1, dist / (n - 1) / lin),
-            np.full(n - 1, ang / (n - 1) / rot),
-            np.max(np.abs(np.diff(qs, axis=0)) / self.qd_max, axis=1),
-        ])
-        self._active = _Segment(cmd.id, qs, np.concatenate([[0.0], np.cumsum(seg)]))
+        try:
+            self._active = movl_segment(cmd.id, self._q, self.model.fk_flange(self._q), cmd.T, self._ik_flange,
+                                        self._limit_alarm, lin, rot, self.qd_max)
+        except MotionAlarm as e:
+            self._alarm(e.alarm)
 
     def _step(self, dt: float) -> None:
         """Advance the motion queue by dt seconds."""
@@ -483,7 +374,7 @@ class SimController:
                 return self._reply(code, (), req.text)
             try:
                 values = handler(req) or ()
-            except _CmdError as e:
+            except CmdError as e:
                 return self._reply(e.code, (), req.text)
         return self._reply(0, values, req.text)
 
@@ -503,9 +394,9 @@ class SimController:
             return -4
         return 0
 
-    def _enqueue(self, cmd: _Queued) -> tuple[str]:
+    def _enqueue(self, cmd: QueuedCommand) -> tuple[str]:
         if not self._enabled or len(self._queue) >= MAX_QUEUE:
-            raise _CmdError(-1)
+            raise CmdError(-1)
         self._next_id += 1
         cmd.id = self._next_id
         self._queue.append(cmd)
@@ -513,133 +404,114 @@ class SimController:
 
     def _cmd_enablerobot(self, req: Request):
         if req.kwargs:
-            raise _CmdError(-20000)
-        _positional(req, (0, 1, 4, 5), [(0.0, 2.0, False), None, None, None, (0, 1, True)])
+            raise CmdError(-20000)
+        parse_positional(req, (0, 1, 4, 5), [(0.0, 2.0, False), None, None, None, (0, 1, True)])
         self._enabled = True
         self._paused = False
 
     def _cmd_disablerobot(self, req: Request):
-        _no_args(req)
+        check_no_args(req)
         self._halt()
         self._enabled = False
 
     def _cmd_clearerror(self, req: Request):
-        _no_args(req)
+        check_no_args(req)
         self._alarms.clear()
 
     def _cmd_poweron(self, req: Request):
-        _no_args(req)
+        check_no_args(req)
         self._powered = True
 
     def _cmd_speedfactor(self, req: Request):
         if req.kwargs:
-            raise _CmdError(-20000)
-        (v,) = _positional(req, (1,), [(1, 100, True)])
+            raise CmdError(-20000)
+        (v,) = parse_positional(req, (1,), [(1, 100, True)])
         self._speed_factor = int(v)
 
-    def _target(self, req: Request, allow_joint: bool = True) -> tuple[str, np.ndarray]:
-        kw = req.kw()
-        keys = [k for k in ("joint", "pose") if k in kw and (allow_joint or k == "pose")]
-        if req.args or len(keys) != 1:
-            raise _CmdError(-20000)
-        try:
-            vals = np.array(parse_number_list(kw[keys[0]]))
-        except ValueError:
-            raise _CmdError(param_error("type", 1)) from None
-        if vals.shape != (6,):
-            raise _CmdError(param_error("type", 1))
-        return keys[0], vals
-
     def _cmd_movj(self, req: Request):
-        key, vals = self._target(req)
-        opts = _options(req, _MOV_OPTS, skip=("joint", "pose"))
+        key, vals = parse_target(req)
+        opts = parse_options(req, MOV_OPTS, skip=("joint", "pose"))
         v = opts.get("v", 100.0)
         if key == "joint":
-            return self._enqueue(_Queued(0, "movj_joint", q=np.deg2rad(vals), v=v))
-        return self._enqueue(_Queued(0, "movj_pose", T=dobot_pose_to_T(vals), v=v))
+            return self._enqueue(QueuedCommand(0, "movj_joint", q=np.deg2rad(vals), v=v))
+        return self._enqueue(QueuedCommand(0, "movj_pose", T=dobot_pose_to_T(vals), v=v))
 
     def _cmd_movl(self, req: Request):
-        key, vals = self._target(req)
-        opts = _options(req, _MOVL_OPTS, skip=("joint", "pose"))
+        key, vals = parse_target(req)
+        opts = parse_options(req, MOVL_OPTS, skip=("joint", "pose"))
         T = dobot_pose_to_T(vals) if key == "pose" else self.model.fk_flange(np.deg2rad(vals))
         speed = opts["speed"] / 1000.0 if "speed" in opts else None
-        return self._enqueue(_Queued(0, "movl", T=T, v=opts.get("v", 100.0), speed_m_s=speed))
+        return self._enqueue(QueuedCommand(0, "movl", T=T, v=opts.get("v", 100.0), speed_m_s=speed))
 
     def _cmd_servoj(self, req: Request):
-        q = _positional(req, (6,), [None] * 6)
-        opts = _options(req, _SERVO_OPTS)
-        return self._enqueue(_Queued(0, "servoj", q=np.deg2rad(q), t=opts.get("t", 0.1)))
+        q = parse_positional(req, (6,), [None] * 6)
+        opts = parse_options(req, SERVO_OPTS)
+        return self._enqueue(QueuedCommand(0, "servoj", q=np.deg2rad(q), t=opts.get("t", 0.1)))
 
     def _cmd_getangle(self, req: Request):
-        _no_args(req)
-        return _f(np.rad2deg(self._q))
+        check_no_args(req)
+        return format_values(np.rad2deg(self._q))
 
     def _cmd_getpose(self, req: Request):
         kw = req.kw()
         if req.args or (kw and set(kw) != {"user", "tool"}):
-            raise _CmdError(-20000)
-        _options(req, _MOV_OPTS[:2])
-        return _f(T_to_dobot_pose(self.model.fk_flange(self._q)))
+            raise CmdError(-20000)
+        parse_options(req, MOV_OPTS[:2])
+        return format_values(T_to_dobot_pose(self.model.fk_flange(self._q)))
 
     def _cmd_robotmode(self, req: Request):
-        _no_args(req)
+        check_no_args(req)
         return (str(int(self._mode())),)
 
     def _cmd_geterrorid(self, req: Request):
-        _no_args(req)
+        check_no_args(req)
         return ("[[" + ",".join(str(a) for a in self._alarms) + "],[],[],[],[],[],[]]",)
 
     def _cmd_getcurrentcommandid(self, req: Request):
-        _no_args(req)
+        check_no_args(req)
         return (str(self._current_id),)
 
     def _cmd_stop(self, req: Request):
-        _no_args(req)
+        check_no_args(req)
         self._halt()
 
     def _cmd_pause(self, req: Request):
-        _no_args(req)
+        check_no_args(req)
         if self._active is not None or self._queue:
             self._paused = True
 
     def _cmd_continue(self, req: Request):
-        _no_args(req)
+        check_no_args(req)
         self._paused = False
 
     def _cmd_emergencystop(self, req: Request):
         if req.kwargs:
-            raise _CmdError(-20000)
-        (on,) = _positional(req, (1,), [(0, 1, True)])
+            raise CmdError(-20000)
+        (on,) = parse_positional(req, (1,), [(0, 1, True)])
         if on:
             self._estop = True
             self._alarm(ALARM_ESTOP, ALARM_SOFTWARE_ESTOP)
         else:
             self._estop = False
 
-    def _io_args(self, req: Request, n_ports: int) -> tuple[int, int]:
-        if req.kwargs:
-            raise _CmdError(-20000)
-        i, s = _positional(req, (2,), [(1, n_ports, True), (0, 1, True)])
-        return int(i), int(s)
-
     def _cmd_tooldo(self, req: Request):
-        return self._enqueue(_Queued(0, "tooldo", io=self._io_args(req, 2)))
+        return self._enqueue(QueuedCommand(0, "tooldo", io=parse_io(req, 2)))
 
     def _cmd_tooldoinstant(self, req: Request):
-        i, s = self._io_args(req, 2)
+        i, s = parse_io(req, 2)
         self._tool_do = (self._tool_do & ~(1 << (i - 1))) | (s << (i - 1))
 
     def _cmd_gettooldo(self, req: Request):
         if req.kwargs:
-            raise _CmdError(-20000)
-        (i,) = _positional(req, (1,), [(1, 2, True)])
+            raise CmdError(-20000)
+        (i,) = parse_positional(req, (1,), [(1, 2, True)])
         return (str((self._tool_do >> (int(i) - 1)) & 1),)
 
     def _cmd_do(self, req: Request):
-        return self._enqueue(_Queued(0, "do", io=self._io_args(req, 16)))
+        return self._enqueue(QueuedCommand(0, "do", io=parse_io(req, 16)))
 
     def _cmd_doinstant(self, req: Request):
-        i, s = self._io_args(req, 16)
+        i, s = parse_io(req, 16)
         self._do = (self._do & ~(1 << (i - 1))) | (s << (i - 1))
 
     # -- servers ---------------------------------------------------------------------------------
