@@ -55,6 +55,20 @@ def test_camera_framed_import_without_extrinsics(scene, tmp_path):
     assert session.manifest["camera_framed"] is True
     obs = session.load_output("observation")
     assert np.array_equal(obs.camera.T_world_cam, np.eye(4)) and np.array_equal(obs.depth, scene.obs.depth)
+    # Inspectable, not dispatchable: the robot pre-flight's calibration check refuses it.
+    from emboalign_viz.dispatch_cli import session_calibrated
+
+    trial = trial_from_session(session)
+    try:
+        assert session_calibrated(session, trial) is False
+    finally:
+        trial.close()
+    calibrated = Session.load(import_scene(**_args(scene, tmp_path, extrinsics=scene.T_txt))["session"])
+    trial = trial_from_session(calibrated)
+    try:
+        assert session_calibrated(calibrated, trial) is True
+    finally:
+        trial.close()
 
 
 def test_bad_input_fails_before_any_session_is_written(scene, tmp_path, rollout_files):
@@ -137,3 +151,39 @@ def test_without_rollout_depth_tracking_runs_and_depth_needs_a_backend(scene, ro
         assert rec.state == "failed" and "no simulator data" in rec.error
     finally:
         trial.close()
+
+
+def test_an_imported_session_in_the_app_runs_all_and_every_panel_draws(scene, rollout_files, program_file, tmp_path):
+    """The app on an imported session (no simulator world): Run all, then every panel of a view updates."""
+    import viser
+
+    from emboalign_viz.app import serve
+    from emboalign_viz.app_cli import open_state
+
+    videos, depth = rollout_files
+    res = import_scene(**_args(scene, tmp_path, extrinsics=scene.T_txt, masks=scene.masks, rollouts=videos,
+                               rollout_depth=depth, constraints=program_file, frames=24))
+    state = open_state(res["session"])
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    app = serve(state, server, url="")
+    try:
+        view = app.view_for_server()
+        assert state.trial.world is None
+        state.submit("all")
+        assert state.wait_idle(120)
+        states = {s: state.trial.state(s) for s in ("selection", "grasp", "retarget", "optimize", "execute")}
+        assert states["selection"] == "done", state.trial.records["selection"]
+        # Execute has no simulator on an imported scene: it fails saying to dispatch to a robot instead.
+        if states["execute"] == "failed":
+            assert "dispatch to a robot" in state.trial.records["execute"].error
+        view.update_all()
+        view.time.set_frame(5)
+        view.robot.run_preflight()  # calibrated: extrinsics were given
+        assert app.robot.prepared is not None and app.robot.prepared.preflight.by_name("calibration").ok
+        assert state.last_error is None, state.last_error
+        assert "Rollout" in view.rollouts.decision.content
+    finally:
+        app._stop.set()
+        app.robot.close()
+        state.close()
+        server.stop()
