@@ -67,6 +67,7 @@ class RobotLink:
         self.host = ""
         self.kind = ""
         self.sim = None  # a SimController this link started itself
+        self.follower = None  # the tabletop object following the simulated gripper (sim_loop)
         self.prepared = None
         self.dispatcher = None
         self.last_record = None
@@ -181,6 +182,9 @@ class RobotLink:
             self.disconnect(client_id)
 
     def close(self) -> None:
+        if self.follower is not None:
+            self.follower.detach()
+            self.follower = None
         if self.client is not None:
             self.disconnect(None)
         if self.sim is not None:
@@ -281,6 +285,7 @@ class RobotLink:
                 return False, "run the pre-flight first"
             if not prepared.preflight.ok:
                 return False, "the pre-flight failed: " + "; ".join(c.detail for c in prepared.preflight.failures)
+            self._follow_on_tabletop()
             self.dispatcher = dp.Dispatcher(self.client, self.model, self.config or dp.DispatchConfig())
             self._thread = threading.Thread(target=self._run, args=(self.dispatcher, prepared, self.kind),
                                             name="emboalign-dispatch", daemon=True)
@@ -288,6 +293,19 @@ class RobotLink:
             self._thread.start()
         self._notify("dispatch")
         return True, "dispatching"
+
+    def _follow_on_tabletop(self) -> None:
+        """On our own simulated controller and the embedded tabletop, the grasped object follows the
+        gripper while tool DO1 is on (`pipeline.robot.sim_loop`), so the scene shows it being carried."""
+        if self.follower is not None:
+            self.follower.detach()
+            self.follower = None
+        st = self._state()
+        if self.sim is None or st is None or st.trial.world is None or st.output("grasp") is None:
+            return
+        from pipeline.robot.sim_loop import attach_tabletop
+
+        self.follower = attach_tabletop(self.sim, st.trial.world, st.output("grasp"), model=self.model)
 
     def _run(self, dispatcher, prepared, kind: str) -> None:
         def progress(fraction: float, text: str = "") -> None:

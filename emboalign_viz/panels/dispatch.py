@@ -112,6 +112,7 @@ class DispatchPanel:
         self._dry_stop = threading.Event()
         self._dry_thread: threading.Thread | None = None
         self.modal = None
+        self._shown_record = link.last_record
         self._last_status = 0.0
         self.folder = gui.add_folder("Robot (Nova 2)", order=60)
         with self.folder:
@@ -242,8 +243,9 @@ class DispatchPanel:
             if now - self._last_status < 0.25:  # live state at most 4 redraws a second per browser
                 return
             self._last_status = now
-        if kind == "dispatch" and not self.link.dispatching and self.link.last_record is not None:
-            rec = self.link.last_record
+        rec = self.link.last_record
+        if kind == "dispatch" and rec is not None and rec is not self._shown_record:  # a dispatch ended
+            self._shown_record = rec
             self.message.content = (f"{'✓' if rec.outcome == 'completed' else '⚠'} dispatch {rec.outcome}: {rec.reason}"
                                     " · stored as a new Execute version")
         self.update()
@@ -287,9 +289,35 @@ class LiveRobot:
         self.link = link
         self.robot: RobotScene | None = None
         self._server = server
+        self._object = None  # (follower, frame handle, T_world_obj at the start) of the carried object
         self._unsubscribe = link.subscribe(self._changed)
 
+    def _follow_object(self) -> None:
+        """Move the grasped object's points with the object pose the simulated tabletop reports."""
+        f = self.link.follower
+        if f is None:
+            return
+        if self._object is None or self._object[0] is not f:
+            st = self.link._state()
+            if st is None or st.output("observation") is None:
+                return
+            from pipeline.robot.dispatch import scene_cloud
+
+            pts, grasped = scene_cloud(st.output("observation"), f.object_name)
+            if self._object is not None:
+                self._object[1].remove()
+            T0 = f.pose()
+            frame = self._server.scene.add_frame("/robot/live_object", show_axes=False)
+            local = (pts[grasped] - T0[:3, 3]) @ T0[:3, :3]  # the object's points in its own frame
+            self._server.scene.add_point_cloud("/robot/live_object/points", local.astype(np.float32),
+                                               colors=(255, 170, 0), point_size=0.004)
+            self._object = (f, frame, T0)
+        T = f.pose()
+        self._object[1].wxyz = tuple(matrix_to_quat_wxyz(T[:3, :3]))
+        self._object[1].position = tuple(T[:3, 3])
+
     def _changed(self, kind: str) -> None:
+        self._follow_object()
         q = self.link.current_q()
         if q is None:
             if self.robot is not None:
@@ -305,6 +333,8 @@ class LiveRobot:
         self._unsubscribe()
         if self.robot is not None:
             self.robot.remove()
+        if self._object is not None:
+            self._object[1].remove()
 
 
 def _interp_q(t: np.ndarray, q: np.ndarray, times: np.ndarray) -> np.ndarray:

@@ -300,8 +300,9 @@ class Dispatcher:
     def _stream(self, stream: np.ndarray, tool_at: dict[int, int], log: _Log, on_progress) -> None:
         period, n = self.config.servo_period_s, len(stream)
         every = max(1, n // 10)
+        shift = 0.0  # time spent waiting for the arm to arrive before a gripper command
         for i, q in enumerate(stream):
-            due = self._t0 + i * period
+            due = self._t0 + shift + i * period
             while self._clock() < due:
                 self._poll(log)
                 self._sleep(_POLL_S)
@@ -311,6 +312,9 @@ class Dispatcher:
             log.q_sent.append(q.copy())
             if i in tool_at:
                 v = tool_at[i]
+                # Close (or open) only once the arm is where the plan closes it, not where it was
+                # commanded to be: a lagging arm would grasp short. The schedule resumes after the wait.
+                shift += self._arrive(q, log, "close" if v else "open")
                 self._send(lambda: self.client.tool_do_instant(1, bool(v)))
                 log.events.append((self._clock() - self._t0, v))
             if on_progress is not None and (i % every == 0 or i == n - 1):
@@ -385,6 +389,19 @@ class Dispatcher:
             return 0.0
         recent = np.asarray(log.q_sent[-TRACKING_WINDOW:])
         return float(np.min(np.max(np.abs(recent - q), axis=1)))
+
+    def _arrive(self, q: np.ndarray, log: _Log, what: str) -> float:
+        """Wait until the arm's joints are within SETTLE_TOL_RAD of q; returns the seconds waited."""
+        start = self._clock()
+        deadline = start + self.config.settle_timeout_s
+        while True:
+            fb = self._poll(log)
+            if fb is not None and float(np.max(np.abs(fb.q_actual_rad - q))) <= SETTLE_TOL_RAD:
+                return self._clock() - start
+            if self._clock() > deadline:
+                raise _Abort("deviation", f"the arm did not reach the {what} pose within "
+                                          f"{self.config.settle_timeout_s:.1f} s")
+            self._sleep(_POLL_S)
 
     def _settle(self, q_last: np.ndarray, log: _Log) -> None:
         deadline = self._clock() + self.config.settle_timeout_s

@@ -20,7 +20,9 @@ def test_dispatch_from_the_page_to_the_simulated_controller(tmp_path, server, br
 
     state = demo_state(store=tmp_path, config=PipelineConfig(n_rollouts=6, n_frames=24, seed=3))
     app = serve(state, server, url=f"http://127.0.0.1:{server.get_port()}")
-    app.robot.config = DispatchConfig(feedback_timeout_s=0.5)  # a busy test process; tests/robot checks 100 ms
+    # A busy test process (an app, a viser server, a browser and a controller): looser watchdogs here;
+    # tests/robot checks the 100 ms feedback and 0.08 rad deviation defaults.
+    app.robot.config = DispatchConfig(feedback_timeout_s=0.5, max_tracking_error_rad=0.3)
     try:
         state.submit("all")
         assert state.wait_idle(180)
@@ -46,6 +48,9 @@ def test_dispatch_from_the_page_to_the_simulated_controller(tmp_path, server, br
         assert state.wait_idle(30)
         assert wait_for(lambda: state.session.verdicts() and state.session.verdicts()[-1].source
                         == "simulated-controller", 10)
+        view = next(iter(app.views.values()))
+        assert wait_for(lambda: "dispatch completed" in view.robot.message.content, 5), view.robot.message.content
+        page.get_by_text("dispatch completed").first.wait_for(timeout=5_000)
         time.sleep(1.0)
         page.screenshot(path=str(artifacts / "robot-dispatched.png"))
     finally:
