@@ -3,6 +3,8 @@ each refusal, a dropped link, an emergency stop with recovery, a tracking deviat
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import json
 import socket
 import threading
@@ -28,7 +30,13 @@ from pipeline.robot.sim_loop import attach_tabletop
 from pipeline.robot.simulator import HOME_Q_RAD, SimController
 
 # A quick plan for the tests that are not about the trial itself (about 1.5 s of streaming).
-FAST = DispatchConfig(plan=PlanConfig(joint_speed_frac=0.9, tcp_speed_max_m_s=0.5, gripper_dwell_s=0.1))
+# Where the 100 ms feedback watchdog is not what a test checks, it gets 0.5 s: the controller, the client
+# and the dispatcher share one test process on 2 cores, where a thread can stall past 100 ms. The link
+# drop test keeps the default (WATCHDOG).
+FAST = DispatchConfig(plan=PlanConfig(joint_speed_frac=0.9, tcp_speed_max_m_s=0.5, gripper_dwell_s=0.1),
+                      feedback_timeout_s=0.5)
+WATCHDOG = replace(FAST, feedback_timeout_s=DispatchConfig().feedback_timeout_s)
+TOLERANT = DispatchConfig(feedback_timeout_s=0.5)
 
 
 def down_pose(x: float, y: float, z: float) -> np.ndarray:
@@ -94,7 +102,7 @@ def test_full_trial_closes_the_loop_on_the_simulated_controller(trial, sim, clie
     assert len(t) == len(frames) and t[-1] == pytest.approx(prepared.plan.duration_s)
     np.testing.assert_allclose(frames[-1]["tcp"], prepared.plan.T_world_tcp[-1], atol=1e-6)
 
-    record = Dispatcher(client, model).run(prepared, armed=True)
+    record = Dispatcher(client, model, TOLERANT).run(prepared, armed=True)
 
     assert record.outcome == "completed", record.reason
     assert record.max_tracking_error_rad < 0.03
@@ -157,7 +165,8 @@ def _wait_sent(sim, n, timeout=3.0):
 @pytest.mark.parametrize("link", ["dashboard", "feedback"])
 def test_link_drop_mid_trajectory_is_lost_connection_and_the_arm_halts(sim, client, model, link):
     prepared = small_prepared(model, HOME_Q_RAD)
-    th, box = _run_in_thread(Dispatcher(client, model, FAST), prepared)
+    assert WATCHDOG.feedback_timeout_s == 0.1
+    th, box = _run_in_thread(Dispatcher(client, model, WATCHDOG), prepared)
     _wait_sent(sim, 15)
     with sim._lock:  # close the controller's side of the link
         conns = list(sim._dash_conns if link == "dashboard" else sim._fb_conns)
@@ -241,9 +250,12 @@ def test_tracking_deviation_stops_the_arm(host, model):
         assert not sim.state_snapshot().moving
 
 
-def test_dispatch_cli_on_a_stored_session(session_dir, sim, capsys):
+def test_dispatch_cli_on_a_stored_session(session_dir, sim, capsys, monkeypatch):
     from emboalign_viz.cli import main
     from emboalign_viz.store import Session
+    from pipeline.robot import dispatch as dp
+
+    monkeypatch.setattr(dp, "DispatchConfig", lambda: TOLERANT)  # see FAST
 
     assert main(["dispatch", session_dir, "--host", sim.host, "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
