@@ -48,6 +48,20 @@ def anchor_indices(num_frames: int, context: int, predict: int, stride: int, who
     return np.arange(context - 1, num_frames - predict, stride, dtype=np.int64)
 
 
+def common_length(rollouts: RolloutSet, who: str) -> int:
+    """T of a non-empty set of rollouts that all have T frames (what Eq. 3 scores side by side)."""
+    if rollouts.count == 0:
+        raise ValueError(f"{who}: rollouts is empty; expected at least one rollout.")
+    T = int(rollouts.rollouts[0].frames.shape[0])
+    for r in rollouts.rollouts:
+        if r.frames.shape[0] != T:
+            raise ValueError(
+                f"{who}: rollout {r.index} has {r.frames.shape[0]} frames, expected "
+                f"T = {T} like rollout {rollouts.rollouts[0].index} (all rollouts need the same length)."
+            )
+    return T
+
+
 def cosine_discrepancy(z_pred: np.ndarray | torch.Tensor, z_obs: np.ndarray | torch.Tensor) -> np.ndarray:
     """1 - cos(z_pred, z_obs) over the last axis (the summand of Eq. 3).
 
@@ -174,15 +188,7 @@ class EmbeddedPlausibility:
     def score(self, rollouts: RolloutSet, ctx: StageContext | None = None) -> Plausibility:
         """s_vis of every rollout (lower is more plausible)."""
         ctx = ctx or StageContext()
-        if rollouts.count == 0:
-            raise ValueError("EmbeddedPlausibility.score: rollouts is empty; expected at least one rollout.")
-        T = int(rollouts.rollouts[0].frames.shape[0])
-        for r in rollouts.rollouts:
-            if r.frames.shape[0] != T:
-                raise ValueError(
-                    f"EmbeddedPlausibility.score: rollout {r.index} has {r.frames.shape[0]} frames, expected "
-                    f"T = {T} like rollout {rollouts.rollouts[0].index} (all rollouts need the same length)."
-                )
+        T = common_length(rollouts, "EmbeddedPlausibility.score")
         anchors = self.anchors(T)
         feats = []
         for n, r in enumerate(rollouts.rollouts):

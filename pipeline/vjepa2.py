@@ -44,6 +44,7 @@ from pipeline.plausibility import (
     cosine_discrepancy,
 )
 from pipeline.plausibility import anchor_indices as _anchor_indices
+from pipeline.plausibility import common_length
 from pipeline.types import Plausibility, RolloutSet
 
 DEFAULT_CHECKPOINT = "facebook/vjepa2-vitl-fpc64-256"
@@ -241,15 +242,7 @@ class VJEPA2Plausibility:
     def score(self, rollouts: RolloutSet, ctx: StageContext | None = None) -> Plausibility:
         """s_vis of every rollout (lower is more plausible), with the per-anchor discrepancies."""
         ctx = ctx or StageContext()
-        if rollouts.count == 0:
-            raise ValueError("VJEPA2Plausibility.score: rollouts is empty; expected at least one rollout.")
-        T = int(rollouts.rollouts[0].frames.shape[0])
-        for r in rollouts.rollouts:
-            if r.frames.shape[0] != T:
-                raise ValueError(
-                    f"VJEPA2Plausibility.score: rollout {r.index} has {r.frames.shape[0]} frames, expected "
-                    f"T = {T} like rollout {rollouts.rollouts[0].index} (all rollouts need the same length)."
-                )
+        T = common_length(rollouts, "VJEPA2Plausibility.score")
         anchors = self.anchors(T)
         C, M = self.config.context, self.config.predict
         videos = []
