@@ -6,7 +6,7 @@ import sys
 import time
 from typing import TextIO
 
-from pipeline.types import STAGE_TITLES, STAGES
+from pipeline.core.types import STAGE_TITLES, STAGES
 
 
 class TerminalProgress:

@@ -31,8 +31,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from pipeline import types as t
-
+from pipeline.core import types as t
 APPLICATION_ID = "emboalign_viz"
 FRAME = "frame"  # timeline of rollout and trajectory frames
 ITERATION = "iteration"  # timeline of optimizer iterates

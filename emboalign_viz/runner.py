@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import PipelineConfig
-from pipeline.context import StageContext
-from pipeline.run import StageRecord, Trial
-from pipeline.types import STAGES
+from pipeline.core.config import PipelineConfig
+from pipeline.core.context import StageContext
+from pipeline.graph.trial import StageRecord, Trial
+from pipeline.core.types import STAGES
 
 from emboalign_viz.progress import TerminalProgress
 
@@ -286,9 +286,9 @@ def run_headless(
         tags: session tags, e.g. ("benchmark",).
         quiet_progress: no progress on stderr.
         trial_hook: called with the Trial after the run and before it closes (benchmarks use it).
-        backends: a `pipeline.backends.BackendChoice` (None: the embedded backends); stored in the session.
+        backends: a `pipeline.graph.backends.BackendChoice` (None: the embedded backends); stored in the session.
     """
-    from emboalign_viz.store import SessionStore
+    from emboalign_viz.store.sessions import SessionStore
     from pipeline.sim import make_world
 
     config.validate()
@@ -302,7 +302,7 @@ def run_headless(
     progress = TerminalProgress(quiet=quiet_progress)
     trial = Trial(config, world=world)
     if backends is not None and not backends.is_embedded:
-        from pipeline.backends import apply_choice
+        from pipeline.graph.backends import apply_choice
 
         apply_choice(trial, backends)
         session.set_backends(backends.to_dict())

@@ -1,9 +1,10 @@
 """The EmboAlign method: stages as functions over frozen dataclasses.
 
-This package never imports viser, rerun or emboalign_viz (DESIGN.md section 2).
+This package never imports viser, rerun or emboalign_viz. Its folders are the data flow, one package
+per stage (see docs/architecture.md).
 """
 
-from pipeline._native import ensure_native_libraries
+from pipeline.core.native import ensure_native_libraries
 
 __version__ = "0.1.0"
 

@@ -1,15 +1,14 @@
 """Constraint programs: parsing (AST whitelist), the sandbox, Eq. 2 costs and ReKep import/export.
 
 See DESIGN.md section 4. Everything here is a plain function of the dataclasses in
-`pipeline.types`; untrusted code runs only inside `Sandbox`'s worker process.
+`pipeline.core.types`; untrusted code runs only inside `Sandbox`'s worker process.
 """
 
-from ._bench import bench_rescore
-from ._check import CheckReport, CheckRow, check_program
-from ._cost import scope_mask, spatial_cost, spatial_costs, stage_windows
-from ._parse import parse_program
-from ._rekep import export_rekep, import_rekep
-from ._sandbox import BatchEvaluator, EvalResult, Rescore, ResidentInputs, Sandbox, SandboxConfig
+from pipeline.constraints.check import CheckReport, CheckRow, check_program
+from pipeline.constraints.cost import scope_mask, spatial_cost, spatial_costs, stage_windows
+from pipeline.constraints.parse import parse_program
+from pipeline.constraints.rekep import export_rekep, import_rekep
+from pipeline.constraints.sandbox.host import BatchEvaluator, EvalResult, Rescore, ResidentInputs, Sandbox, SandboxConfig
 
 __all__ = [
     "BatchEvaluator",
@@ -20,7 +19,6 @@ __all__ = [
     "ResidentInputs",
     "Sandbox",
     "SandboxConfig",
-    "bench_rescore",
     "check_program",
     "export_rekep",
     "import_rekep",

@@ -27,7 +27,7 @@ from pipeline.robot._stream import (
 )
 from pipeline.robot.model import Nova2Model
 from pipeline.robot.plan import Plan, Preflight, Segment, build_program, plan, preflight
-from pipeline.types import Execution, Verdict
+from pipeline.core.types import Execution, Verdict
 
 __all__ = [
     "CLOUD_VOXEL_M", "OUTCOMES", "SETTLE_TOL_RAD", "TRACKING_WINDOW", "DispatchConfig", "DispatchRecord",
@@ -68,7 +68,7 @@ def _voxel_thin(P: np.ndarray, voxel: float) -> np.ndarray:
 def scene_cloud(observation, object_name: str) -> tuple[np.ndarray, np.ndarray]:
     """World points of the observation's valid depth (P, 3), thinned to CLOUD_VOXEL_M, and a (P,) mask
     of the grasped object's points (its instance mask), which the collision check exempts."""
-    from pipeline.grasp import backproject_pixels
+    from pipeline.grasp.embedded import backproject_pixels
 
     depth, masks = np.asarray(observation.depth), np.asarray(observation.instance_masks)
     v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
@@ -102,7 +102,7 @@ def prepare(trial, model: Nova2Model, q_current, config: DispatchConfig = Dispat
         calibrated: whether the camera-to-robot transform is a real calibration. Default: the embedded
             tabletop (`trial.world is not None`) is calibrated by construction; an imported scene is
             not, because a Trial does not say whether its observation is camera-framed (the session
-            manifest's `camera_framed` does: see `emboalign_viz.dispatch_cli.session_calibrated`).
+            manifest's `camera_framed` does: see `emboalign_viz.cli.dispatch.session_calibrated`).
         T_world_base: (4, 4) robot base in the world; identity (world = robot base) by default.
     """
     grasp = trial.outputs.get("grasp")

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.geometry import matrix_to_rotvec, rotvec_to_matrix
+from pipeline.core.geometry import matrix_to_rotvec, rotvec_to_matrix
 from pipeline.robot.model import JOINT_NAMES, Q_MAX, Q_MIN, QD_MAX, IKPath, Nova2Model
 
 SEGMENT_NAMES = ("approach", "descend", "close", "follow", "open", "retreat")

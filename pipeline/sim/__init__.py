@@ -1,12 +1,12 @@
 """The embedded simulated tabletop: six tasks, RGB-D rendering, a rollout generator with injected
-hallucinations, kinematic execution with a per-task success check, and recorded constraint programs.
+hallucinations, and kinematic execution with a per-task success check. The embedded VLM that writes this world's
+constraint programs is `pipeline.constraints.embedded`.
 
-DESIGN.md section 6; the tasks, contact models and thresholds are written down in docs/tasks.md.
+The tasks, contact models and thresholds are written down in docs/tasks.md.
 """
 
-from pipeline.config import TASKS
+from pipeline.core.config import TASKS
 from pipeline.sim._execute import SUCCESS_THRESHOLDS, execute
-from pipeline.sim._programs import recorded_program
 from pipeline.sim._render import observe
 from pipeline.sim._rollouts import SimPrivate, generate_rollouts, rendered_depth
 from pipeline.sim._world import WorldSpec, make_world
@@ -21,5 +21,4 @@ __all__ = [
     "generate_rollouts",
     "rendered_depth",
     "execute",
-    "recorded_program",
 ]

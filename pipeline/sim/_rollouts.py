@@ -11,11 +11,11 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.context import StageContext
+from pipeline.core.context import StageContext
 from pipeline.sim._render import FrameState, renderer_for
 from pipeline.sim._script import DEFECTS, LABELS, Motion, script_rollout
 from pipeline.sim._world import WorldSpec
-from pipeline.config import TASKS
+from pipeline.core.config import TASKS
 
 
 @dataclass(frozen=True, eq=False)

@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import TASKS
+from pipeline.core.config import TASKS
 from pipeline.sim import _geometry as geo
-from pipeline.types import Camera
+from pipeline.core.types import Camera
 
 # Camera: fixed, looking down at the workspace from in front of the robot.
 CAMERA_EYE = (0.84, 0.02, 0.50)
@@ -305,7 +305,7 @@ def make_world(task: str, seed: int, width: int = 320, height: int = 240) -> Wor
     """The scene of one of the six tasks, varied by `seed` (positions, small yaw, sizes by mm).
 
     Args:
-        task: one of `pipeline.config.TASKS`.
+        task: one of `pipeline.core.config.TASKS`.
         seed: any integer; the same (task, seed) gives the identical world.
         width: image width in pixels.
         height: image height in pixels.

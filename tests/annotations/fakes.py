@@ -6,10 +6,10 @@ from dataclasses import replace
 
 import pytest
 
-from emboalign_viz.annotations import Annotation, AnnotationStore
-from emboalign_viz.store import SessionStore
-from pipeline.config import PipelineConfig
-from pipeline.types import Verdict
+from emboalign_viz.store.annotations import Annotation, AnnotationStore
+from emboalign_viz.store.sessions import SessionStore
+from pipeline.core.config import PipelineConfig
+from pipeline.core.types import Verdict
 
 
 def _verdict(store_session, source: str, success: bool) -> None:

@@ -8,11 +8,11 @@ from dataclasses import replace
 
 import pytest
 
-from emboalign_viz.annotations import (
+from emboalign_viz.store.annotations import (
     DB_NAME, FAILURE_MODES, SCHEMA_VERSION, Annotation, AnnotationError, AnnotationStore, annotation_context,
 )
-from emboalign_viz.store import SessionStore
-from pipeline.config import PipelineConfig
+from emboalign_viz.store.sessions import SessionStore
+from pipeline.core.config import PipelineConfig
 
 
 @pytest.fixture

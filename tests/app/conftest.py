@@ -36,9 +36,9 @@ def server():
 @pytest.fixture
 def make_app(tmp_path, server):
     """Build the app on `server` around a trial (a SyntheticTrial by default), stored under tmp_path."""
-    from emboalign_viz.app import serve
-    from emboalign_viz.app_state import AppState
-    from emboalign_viz.store import SessionStore
+    from emboalign_viz.app.server import serve
+    from emboalign_viz.app.state import AppState
+    from emboalign_viz.store.sessions import SessionStore
 
     apps = []
 

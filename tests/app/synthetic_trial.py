@@ -12,9 +12,9 @@ import time
 
 import numpy as np
 
-from pipeline import types as t
-from pipeline.config import PipelineConfig
-from pipeline.run import Trial
+from pipeline.core import types as t
+from pipeline.core.config import PipelineConfig
+from pipeline.graph.trial import Trial
 from tests.store import synthetic as S
 
 N = 3

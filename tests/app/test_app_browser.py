@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from pipeline.types import STAGES
+from pipeline.core.types import STAGES
 from tests.app.synthetic_trial import wait_for
 from tests.app.synthetic_trial import open_page
 
@@ -59,10 +59,10 @@ def test_two_pages_keep_their_own_frame(make_app, browser_context_factory, artif
 
 def test_real_demo_page(tmp_path, server, browser_context_factory, artifacts):
     """The embedded tabletop in the browser: the observation cloud, then every stage the pipeline runs."""
-    from pipeline.config import PipelineConfig
+    from pipeline.core.config import PipelineConfig
 
-    from emboalign_viz.app import serve
-    from emboalign_viz.app_cli import demo_state
+    from emboalign_viz.app.server import serve
+    from emboalign_viz.cli.app import demo_state
 
     state = demo_state(store=tmp_path, config=PipelineConfig(n_rollouts=6, n_frames=24))
     app = serve(state, server, url=f"http://127.0.0.1:{server.get_port()}")

@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from emboalign_viz.annotations import AnnotationStore
+from emboalign_viz.store.annotations import AnnotationStore
 from tests.app.synthetic_trial import wait_for
 from tests.app.synthetic_trial import open_page
 

@@ -7,11 +7,11 @@ import time
 import numpy as np
 import pytest
 
-from pipeline.config import PipelineConfig
+from pipeline.core.config import PipelineConfig
 from pipeline.sim import make_world
 
-from emboalign_viz.app import ClientView
-from emboalign_viz.app_state import AppState
+from emboalign_viz.app.server import ClientView
+from emboalign_viz.app.state import AppState
 from tests.app.synthetic_trial import wait_for
 
 CFG = PipelineConfig(n_rollouts=6, n_frames=24, seed=3)  # seed 0 accepts no rollout at N = 6, T = 24
@@ -20,7 +20,7 @@ CFG = PipelineConfig(n_rollouts=6, n_frames=24, seed=3)  # seed 0 accepts no rol
 @pytest.fixture(scope="module")
 def optimized_trial():
     """A real embedded trial (stack, seed 3) run up to optimize, shared by the tests (read-only)."""
-    from pipeline.run import Trial
+    from pipeline.graph.trial import Trial
 
     trial = Trial(CFG, world=make_world(CFG.task, CFG.seed, CFG.width, CFG.height))
     for s in ("observation", "keypoints", "constraints", "rollouts", "plausibility", "tracking", "depth",
@@ -33,8 +33,8 @@ def optimized_trial():
 
 @pytest.fixture
 def robot_app(tmp_path, server, optimized_trial):
-    from emboalign_viz.app import serve
-    from emboalign_viz.store import SessionStore
+    from emboalign_viz.app.server import serve
+    from emboalign_viz.store.sessions import SessionStore
 
     session = SessionStore(tmp_path / "store").create(CFG, "stack", task=CFG.task)
     state = AppState(optimized_trial, session)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from emboalign_viz.image_pick import camera_image_plane, pixel_from_ray
-from pipeline.types import Camera
+from emboalign_viz.app.image_pick import camera_image_plane, pixel_from_ray
+from pipeline.core.types import Camera
 
 
 def _camera() -> Camera:

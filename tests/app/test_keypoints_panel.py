@@ -7,13 +7,13 @@ import re
 import numpy as np
 import pytest
 
-from pipeline.config import PipelineConfig
-from pipeline.depth import backproject
-from pipeline.run import Trial
-from pipeline.types import STAGES
+from pipeline.core.config import PipelineConfig
+from pipeline.depth.lifting import backproject
+from pipeline.graph.trial import Trial
+from pipeline.core.types import STAGES
 
-from emboalign_viz import keypoint_edit as ke
-from emboalign_viz.app_state import trial_from_session
+from pipeline.keypoints import edits as ke
+from emboalign_viz.app.state import trial_from_session
 from tests.app.synthetic_trial import SyntheticTrial
 
 DOWNSTREAM = ("constraints", "tracking", "depth", "selection", "grasp", "retarget", "optimize", "execute")

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from emboalign_viz.cli import main
-from emboalign_viz.store import SessionStore, validate_session
+from emboalign_viz.cli.main import main
+from emboalign_viz.store.sessions import SessionStore, validate_session
 
 
 def _last_json(out: str) -> dict:
@@ -85,7 +85,7 @@ def test_real_run_recording_reads_back(tmp_path):
 
     from emboalign_viz import rerun_log as rl
     from emboalign_viz.runner import run_headless
-    from pipeline.config import PipelineConfig
+    from pipeline.core.config import PipelineConfig
 
     summary = run_headless(PipelineConfig(task="stack", seed=0, n_rollouts=4, n_frames=16,
                                           fallback="min-cost"), store=tmp_path)

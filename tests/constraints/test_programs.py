@@ -16,7 +16,7 @@ from pipeline.constraints import (
     scope_mask,
     spatial_cost,
 )
-from pipeline.constraints._bench import BENCH_METADATA, BENCH_PROGRAM, _loop_values
+from emboalign_viz.bench.rescore import BENCH_METADATA, BENCH_PROGRAM, _loop_values
 
 HELPERS = '''
 def midpoint(a, b):
@@ -127,7 +127,7 @@ def test_control_flow_is_vectorized_and_equal_to_the_loop(sandbox, scene):
 
 
 def test_rekep_style_program_is_vectorized_and_exact(sandbox):
-    from pipeline.constraints._bench import _rollouts, _source
+    from emboalign_viz.bench.rescore import _rollouts, _source
 
     ee, kp = _rollouts(4, 12, 12)
     grasped = np.zeros(12, bool)

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from pipeline.constraints import Sandbox, SandboxConfig, parse_program, scope_mask, spatial_cost, spatial_costs
-from pipeline.constraints import _parse
-from pipeline.constraints._bench import BENCH_METADATA, _body_edit_source, _loop_values, _rollouts, _source
-from pipeline.types import RolloutCost
+from pipeline.constraints import parse as _parse
+from emboalign_viz.bench.rescore import BENCH_METADATA, _body_edit_source, _loop_values, _rollouts, _source
+from pipeline.core.types import RolloutCost
 
 N, T, K = 5, 9, 12
 
@@ -223,7 +223,7 @@ def test_spatial_costs_equal_one_rollout_at_a_time():
 
 def _reference_cost(program, values, mask, rollout, errors) -> RolloutCost:
     """Eq. 2 written plainly, one constraint at a time."""
-    from pipeline.types import Violation
+    from pipeline.core.types import Violation
 
     per, viol, errs = {}, [], {}
     for c, name in enumerate(program.names):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.constraints import Sandbox, SandboxConfig, parse_program
-from pipeline.constraints._sandbox import _Compiled
+from pipeline.constraints.sandbox.host import _Compiled
 
 from .hostile_corpus import CORPUS
 

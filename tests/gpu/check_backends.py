@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from emboalign_viz.gpu_check import main  # noqa: E402
+from emboalign_viz.bench.gpu import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.config import PipelineConfig
-from pipeline.run import Trial
-from pipeline.types import STAGES
+from pipeline.core.config import PipelineConfig
+from pipeline.graph.trial import Trial
+from pipeline.core.types import STAGES
 
 SMALL = dict(n_rollouts=6, n_frames=24)
 

@@ -1,13 +1,13 @@
-"""Picking backends by name (`pipeline.backends`): validation, lazy loading, stored and restored."""
+"""Picking backends by name (`pipeline.graph.backends`): validation, lazy loading, stored and restored."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from pipeline.backends import BackendChoice, Lazy, apply_choice
-from pipeline.config import PipelineConfig
-from pipeline.run import Trial
+from pipeline.graph.backends import BackendChoice, Lazy, apply_choice
+from pipeline.core.config import PipelineConfig
+from pipeline.graph.trial import Trial
 
 SMALL = PipelineConfig(n_rollouts=3, n_frames=12)
 
@@ -44,8 +44,8 @@ def test_a_real_backend_loads_on_first_use_and_names_the_result(transformers, tm
 
 
 def test_the_choice_is_stored_and_a_reopened_session_uses_it(tmp_path):
-    from emboalign_viz.app_state import trial_from_session
-    from emboalign_viz.store import Session, SessionStore
+    from emboalign_viz.app.state import trial_from_session
+    from emboalign_viz.store.sessions import Session, SessionStore
 
     choice = BackendChoice(tracking="cotracker3:/nowhere/co-tracker", vlm="openai:some-model")
     session = SessionStore(tmp_path).create(SMALL, "stack", task="stack")
@@ -64,7 +64,7 @@ def test_the_choice_is_stored_and_a_reopened_session_uses_it(tmp_path):
 
 
 def test_run_refuses_an_unknown_backend_name(capsys):
-    from emboalign_viz.cli import main
+    from emboalign_viz.cli.main import main
 
     assert main(["run", "--plausibility", "bogus", "--n", "2", "--frames", "8"]) == 2
     assert "--plausibility: unknown backend 'bogus'" in capsys.readouterr().err

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-import pipeline.cotracker as ct
-from pipeline.context import StageContext
-from pipeline.cotracker import CoTracker3, CoTrackerConfig, CoTrackerUnavailable, support_points
-from pipeline.types import Rollout
+import pipeline.tracking.cotracker3 as ct
+from pipeline.core.context import StageContext
+from pipeline.tracking.cotracker3 import CoTracker3, CoTrackerConfig, CoTrackerUnavailable, support_points
+from pipeline.core.types import Rollout
 
 T, H, W = 12, 48, 64
 FLOW = np.array([1.5, -0.5])  # pixels per frame
@@ -198,7 +198,7 @@ def test_loads_a_local_checkout_through_torch_hub_and_its_checkpoint(tmp_path, m
     repo.mkdir(parents=True)
     (repo / "hubconf.py").write_text(textwrap.dedent(FAKE_HUBCONF))
     # No checkpoint: refused unless random weights are asked for, which the name then says.
-    with caplog.at_level(logging.INFO, logger="pipeline.cotracker"):
+    with caplog.at_level(logging.INFO, logger="pipeline.tracking.cotracker3"):
         tr = CoTracker3(CoTrackerConfig(repo_dir=str(hub), random_weights=True))
     assert tr.name == "cotracker3:offline:random-weights" and tr.checkpoint is None
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
@@ -206,7 +206,7 @@ def test_loads_a_local_checkout_through_torch_hub_and_its_checkpoint(tmp_path, m
     (hub / "checkpoints").mkdir()
     torch.save({"shift": torch.tensor([2.0, -1.0])}, hub / "checkpoints" / "scaled_offline.pth")
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="pipeline.cotracker"):
+    with caplog.at_level(logging.INFO, logger="pipeline.tracking.cotracker3"):
         tr = CoTracker3(CoTrackerConfig(repo_dir=str(hub)))
     assert not caplog.records  # the licence line is logged once per process
     assert tr.name == "cotracker3:offline" and tr.checkpoint == hub / "checkpoints" / "scaled_offline.pth"
@@ -216,8 +216,8 @@ def test_loads_a_local_checkout_through_torch_hub_and_its_checkpoint(tmp_path, m
 
 
 def test_in_the_stage_graph_on_the_embedded_tabletop():
-    from pipeline.config import PipelineConfig
-    from pipeline.run import Trial
+    from pipeline.core.config import PipelineConfig
+    from pipeline.graph.trial import Trial
 
     model = FlowModel()
     trial = Trial(PipelineConfig(task="stack", seed=0, n_rollouts=2, n_frames=12))

@@ -10,7 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from pipeline.depth_anything import (
+from pipeline.depth.depth_anything import (
     DepthAnythingConfig,
     DepthAnythingV2Depth,
     ExternalDepthConfig,
@@ -22,8 +22,8 @@ from pipeline.depth_anything import (
     robust_line,
     tie_frames,
 )
-from pipeline.model_io import ExternalCommandError, WeightsMissing
-from pipeline.types import Rollout
+from pipeline.core.model_io import ExternalCommandError, WeightsMissing
+from pipeline.core.types import Rollout
 
 H, W = 48, 64
 
@@ -243,7 +243,7 @@ def _scene_rollout(T: int = 12) -> Rollout:
 @pytest.mark.parametrize("mode,scale", [("npy", 1.0), ("png", 0.001), ("stack", 1.0)])
 def test_external_depth_reads_frames_resized_to_the_rollout(tool: str, mode: str, scale: float) -> None:
     seen: list[tuple[float, str]] = []
-    from pipeline.context import StageContext
+    from pipeline.core.context import StageContext
 
     backend = ExternalVideoDepth(ExternalDepthConfig(command=f"{tool} --mode {mode}", png_scale=scale, label="fake"))
     depth = backend.estimate(_scene_rollout(), StageContext(on_progress=lambda f, s: seen.append((f, s))))

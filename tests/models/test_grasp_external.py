@@ -8,9 +8,9 @@ import textwrap
 import numpy as np
 import pytest
 
-from pipeline.geometry import invert_pose, is_rotation, make_pose, rotvec_to_matrix, transform_points
-from pipeline.grasp import GraspError
-from pipeline.grasp_external import (
+from pipeline.core.geometry import invert_pose, is_rotation, make_pose, rotvec_to_matrix, transform_points
+from pipeline.grasp.embedded import GraspError
+from pipeline.grasp.contact_graspnet import (
     CGN_GRIPPER_DEPTH,
     ContactGraspNetAdapter,
     ContactGraspNetConfig,
@@ -120,7 +120,7 @@ def test_entry_points_load_from_a_file_or_a_module(tmp_path) -> None:
     adapter = ContactGraspNetAdapter(ContactGraspNetConfig(entry_point=f"{f}:predict"))
     g = adapter.grasp(box_points(), None, "b")
     np.testing.assert_allclose(g.T_world_grasp[:3, 3], box_points().mean(axis=0), atol=1e-6)
-    assert load_entry_point("pipeline.grasp_external:cgn_to_tcp") is cgn_to_tcp
+    assert load_entry_point("pipeline.grasp.contact_graspnet:cgn_to_tcp") is cgn_to_tcp
     with pytest.raises(ValueError, match="should look like"):
         load_entry_point("no_colon")
     with pytest.raises(FileNotFoundError):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.segmentation import (
+from pipeline.observation.sam import (
     MaskPrompt,
     SamSegmenter,
     SegmentationConfig,

@@ -11,11 +11,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from pipeline.context import Cancelled, StageContext
-from pipeline.model_io import ExternalCommandError, WeightsMissing
-from pipeline.types import Camera, Observation
-from pipeline.video import decode_mp4
-from pipeline.video_generation import (
+from pipeline.core.context import Cancelled, StageContext
+from pipeline.core.model_io import ExternalCommandError, WeightsMissing
+from pipeline.core.types import Camera, Observation
+from pipeline.core.video import decode_mp4
+from pipeline.rollouts.wan import (
     ExternalCommandVideos,
     ExternalVideosConfig,
     WanI2VConfig,
@@ -67,8 +67,8 @@ def test_generation_size_keeps_aspect_near_max_area() -> None:
 
 def test_generated_frames_fit_the_observation_like_folder_videos() -> None:
     """A 2:1 clip becomes a 4:3 observation by a centre crop (no stretch), the FolderVideos rule."""
-    from pipeline.video_backends import apply_plan, resample_plan
-    from pipeline.video_generation import fit_to_observation
+    from pipeline.rollouts.folder import apply_plan, resample_plan
+    from pipeline.rollouts.wan import fit_to_observation
 
     clip = np.zeros((9, 100, 200, 3), np.uint8)
     clip[:, :, :33] = 255  # a white band on the left: cropped away

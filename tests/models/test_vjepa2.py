@@ -7,9 +7,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pipeline.plausibility import EmbeddedPlausibility, EmbeddedPlausibilityConfig
-from pipeline.types import Rollout, RolloutSet
-from pipeline.vjepa2 import (
+from pipeline.plausibility.eq3 import EmbeddedPlausibility, EmbeddedPlausibilityConfig
+from pipeline.core.types import Rollout, RolloutSet
+from pipeline.plausibility.vjepa2 import (
     DEFAULT_CHECKPOINT,
     VJEPA2Plausibility,
     VJEPA2PlausibilityConfig,

@@ -12,12 +12,12 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.config import PipelineConfig
-from pipeline.context import StageContext
-from pipeline.generation import VlmAnswer
-from pipeline.run import Trial
-from pipeline.types import Camera, Keypoints, Observation
-from pipeline.vlm import OpenAIChatConfig, OpenAIChatVLM, VlmError, build_prompt, extract_program
+from pipeline.core.config import PipelineConfig
+from pipeline.core.context import StageContext
+from pipeline.rollouts.base import VlmAnswer
+from pipeline.graph.trial import Trial
+from pipeline.core.types import Camera, Keypoints, Observation
+from pipeline.constraints.openai import OpenAIChatConfig, OpenAIChatVLM, VlmError, build_prompt, extract_program
 
 KEY = "sk-test-0123456789abcdef"
 MODEL = "test-vlm-7b"
@@ -323,7 +323,7 @@ def test_through_the_stage_graph_on_the_embedded_tabletop(server):
 
 def test_the_prompt_example_is_a_valid_program():
     from pipeline.constraints import check_program, parse_program
-    from pipeline.vlm import _EXAMPLE
+    from pipeline.constraints.openai import _EXAMPLE
 
     prog = parse_program(_EXAMPLE)
     assert prog.program_error is None and all(c.error is None for c in prog.constraints)
@@ -335,7 +335,7 @@ def test_the_prompt_example_is_a_valid_program():
 def test_the_exchange_is_stored_in_the_session(server, tmp_path):
     """What was asked and answered lands beside the program version (vlm/vN/), never the API key."""
     from emboalign_viz.runner import SessionRecorder
-    from emboalign_viz.store import SessionStore
+    from emboalign_viz.store.sessions import SessionStore
 
     cfg = PipelineConfig(task="stack", seed=0, n_rollouts=3, n_frames=12)
     session = SessionStore(tmp_path).create(cfg, "stack", task="stack")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.types import Camera, Observation, Rollout, RolloutSet
+from pipeline.core.types import Camera, Observation, Rollout, RolloutSet
 
 H, W = 240, 320
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.depth import EmbeddedDepth, EmbeddedDepthConfig, backproject, fit_affine, lift, project, sample_depth
-from pipeline.types import Rollout, Track2D
+from pipeline.depth.lifting import EmbeddedDepth, EmbeddedDepthConfig, backproject, fit_affine, lift, project, sample_depth
+from pipeline.core.types import Rollout, Track2D
 from tests.perception import _synth as S
 
 T = 6

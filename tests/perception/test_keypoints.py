@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.depth import project
-from pipeline.keypoints import KeypointConfig, annotate_keypoints, propose_keypoints
+from pipeline.depth.lifting import project
+from pipeline.keypoints.proposal import KeypointConfig, annotate_keypoints, propose_keypoints
 from tests.perception import _synth as S
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.plausibility import (
+from pipeline.plausibility.eq3 import (
     EmbeddedPlausibility,
     EmbeddedPlausibilityConfig,
     cosine_discrepancy,

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.context import Cancelled, StageContext
-from pipeline.tracking import LKConfig, LucasKanadeTracker
-from pipeline.types import Rollout
+from pipeline.core.context import Cancelled, StageContext
+from pipeline.tracking.embedded import LKConfig, LucasKanadeTracker
+from pipeline.core.types import Rollout
 from tests.perception import _synth as S
 
 T = 48
@@ -96,7 +96,7 @@ def test_object_that_jumps_out_of_lk_range_is_redetected_by_appearance():
 
 
 def test_colour_check_rejects_a_grey_pixel_on_a_coloured_point():
-    from pipeline.tracking import _colour_matches, _neighbourhood_chroma
+    from pipeline.tracking.embedded import _colour_matches, _neighbourhood_chroma
 
     f0 = np.zeros((20, 20, 3), np.uint8)
     f0[:] = (210, 180, 30)  # yellow

@@ -7,8 +7,8 @@ import pytest
 import rerun as rr
 
 from emboalign_viz import rerun_log as rl
-from pipeline import types as t
-from pipeline.video import decode_mp4, encode_mp4
+from pipeline.core import types as t
+from pipeline.core.video import decode_mp4, encode_mp4
 from tests.store import synthetic as S
 
 COSTS = ("above", "bad")

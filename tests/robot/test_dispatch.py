@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from pipeline.config import PipelineConfig
+from pipeline.core.config import PipelineConfig
 from pipeline.robot.client import DobotClient
 from pipeline.robot.dispatch import (
     DispatchConfig,
@@ -82,8 +82,8 @@ def session_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def trial(session_dir):
-    from emboalign_viz.app_state import trial_from_session
-    from emboalign_viz.store import Session
+    from emboalign_viz.app.state import trial_from_session
+    from emboalign_viz.store.sessions import Session
 
     t = trial_from_session(Session.load(session_dir))
     yield t
@@ -251,8 +251,8 @@ def test_tracking_deviation_stops_the_arm(host, model):
 
 
 def test_dispatch_cli_on_a_stored_session(session_dir, sim, capsys, monkeypatch):
-    from emboalign_viz.cli import main
-    from emboalign_viz.store import Session
+    from emboalign_viz.cli.main import main
+    from emboalign_viz.store.sessions import Session
     from pipeline.robot import dispatch as dp
 
     monkeypatch.setattr(dp, "DispatchConfig", lambda: TOLERANT)  # see FAST
@@ -278,7 +278,7 @@ def test_dispatch_cli_on_a_stored_session(session_dir, sim, capsys, monkeypatch)
 
 def test_robot_sim_cli_calls_the_simulator(monkeypatch):
     import pipeline.robot.simulator as simulator
-    from emboalign_viz.cli import main
+    from emboalign_viz.cli.main import main
 
     calls = []
     monkeypatch.setattr(simulator, "robot_sim_main", lambda *a: calls.append(a) or 0)

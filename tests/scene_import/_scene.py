@@ -9,8 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.sim import generate_rollouts, make_world, observe, recorded_program, rendered_depth
-from pipeline.types import Observation
+from pipeline.constraints.embedded import recorded_program
+from pipeline.sim import generate_rollouts, make_world, observe, rendered_depth
+from pipeline.core.types import Observation
 
 
 @dataclass

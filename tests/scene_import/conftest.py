@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.keypoints import propose_keypoints
+from pipeline.keypoints.proposal import propose_keypoints
 from tests.scene_import._scene import write_program, write_rollouts, write_scene
 
 

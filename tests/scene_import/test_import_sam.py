@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from emboalign_viz.import_cli import import_scene
-from pipeline.scene_import import SceneImportError
+from emboalign_viz.cli.imports import import_scene
+from pipeline.observation.files import SceneImportError
 
 
 def _tiny_sam():
@@ -44,7 +44,7 @@ def test_masks_from_sam_prompts(scene, tmp_path):
     result = import_scene(rgb=scene.rgb, depth=scene.depth_png, intrinsics=scene.K_txt, extrinsics=scene.T_txt,
                           instruction="stack the blocks", sam_prompts=prompts, store=tmp_path / "store",
                           sam_model=_tiny_sam())
-    from emboalign_viz.store import Session
+    from emboalign_viz.store.sessions import Session
 
     session = Session.load(result["session"])
     obs = session.load_output("observation")

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.keypoints import propose_keypoints
-from pipeline.scene_import import (
+from pipeline.keypoints.proposal import propose_keypoints
+from pipeline.observation.files import (
     SceneImportError, depth_points, load_scene, read_depth, read_extrinsics, read_intrinsics, read_masks,
 )
 

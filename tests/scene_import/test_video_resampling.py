@@ -6,12 +6,12 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.context import StageContext
-from pipeline.depth_files import FileDepth
-from pipeline.scene_import import SceneImportError
-from pipeline.types import Rollout
-from pipeline.video import decode_mp4
-from pipeline.video_backends import (
+from pipeline.core.context import StageContext
+from pipeline.depth.files import FileDepth
+from pipeline.observation.files import SceneImportError
+from pipeline.core.types import Rollout
+from pipeline.core.video import decode_mp4
+from pipeline.rollouts.folder import (
     FolderVideos, adjust_K, apply_plan, probe_video, resample_plan,
 )
 from tests.scene_import._scene import write_video

@@ -7,7 +7,7 @@ import numpy as np
 from pipeline.sim._rollouts import SimPrivate
 from pipeline.sim._truth import keypoint_tracks
 from pipeline.sim._world import WorldSpec
-from pipeline.types import Keypoints, Observation
+from pipeline.core.types import Keypoints, Observation
 
 
 def simple_keypoints(obs: Observation) -> Keypoints:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.sim import TASKS, make_world, observe, recorded_program
+from pipeline.constraints.embedded import recorded_program
+from pipeline.sim import TASKS, make_world, observe
 from pipeline.sim._rollouts import simulate_truth
 
 from .helpers import compile_program, program_values, simple_keypoints

@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from pipeline.context import Cancelled, StageContext
+from pipeline.core.context import Cancelled, StageContext
 from pipeline.sim import TASKS, SimPrivate, generate_rollouts, make_world, observe, rendered_depth
 from pipeline.sim._render import renderer_for
 from pipeline.sim._rollouts import default_labels, simulate_truth

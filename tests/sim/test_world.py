@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.config import TASKS as CONFIG_TASKS
+from pipeline.core.config import TASKS as CONFIG_TASKS
 from pipeline.sim import TASKS, WorldSpec, make_world, observe
 
 

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from pipeline import types as t
-from pipeline.video import decode_mp4, encode_mp4
+from pipeline.core import types as t
+from pipeline.core.video import decode_mp4, encode_mp4
 
 H, W = 48, 64
 K_PTS = 4
@@ -161,7 +161,7 @@ def verdict(success: bool = True, source: str = "kinematic-sim") -> t.Verdict:
 
 
 def all_outputs() -> dict[str, object]:
-    """One instance of every dataclass of pipeline.types, keyed by class name."""
+    """One instance of every dataclass of pipeline.core.types, keyed by class name."""
     return {
         "Camera": camera(), "Observation": observation(), "Keypoints": keypoints(),
         "ConstraintSpec": program().constraints[0], "ConstraintProgram": program(), "Rollout": rollout(0),

@@ -9,10 +9,10 @@ import zipfile
 import numpy as np
 import pytest
 
-import emboalign_viz.store as store_mod
-from emboalign_viz.schema import SessionError
-from emboalign_viz.store import SessionStore, atomic_write, atomic_write_json, validate_main, validate_session
-from pipeline.config import PipelineConfig
+import emboalign_viz.store.sessions as store_mod
+from emboalign_viz.store.schema import SessionError
+from emboalign_viz.store.sessions import SessionStore, atomic_write, atomic_write_json, validate_main, validate_session
+from pipeline.core.config import PipelineConfig
 from tests.store import synthetic as S
 
 

@@ -4,9 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import geometry as geo
-
-
+from pipeline.core import geometry as geo
 def test_rotvec_matrix_round_trip_and_scipy_agreement():
     rng = np.random.default_rng(0)
     rv = rng.normal(size=(20, 3))

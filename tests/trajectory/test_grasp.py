@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from pipeline.geometry import is_rotation
-from pipeline.grasp import AntipodalConfig, AntipodalGrasp, GraspError, estimate_normals, object_points
-from pipeline.types import Camera, Observation
+from pipeline.core.geometry import is_rotation
+from pipeline.grasp.embedded import AntipodalConfig, AntipodalGrasp, GraspError, estimate_normals, object_points
+from pipeline.core.types import Camera, Observation
 
 
 def box_cloud(centre, size, step=0.003):

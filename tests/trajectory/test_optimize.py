@@ -6,10 +6,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pipeline.config import OptimizeConfig
-from pipeline.context import Cancelled, StageContext
-from pipeline.geometry import make_pose, transform_points
-from pipeline.optimize import (
+from pipeline.core.config import OptimizeConfig
+from pipeline.core.context import Cancelled, StageContext
+from pipeline.core.geometry import make_pose, transform_points
+from pipeline.optimize.solver import (
     CountingEvaluator,
     baseline_slsqp,
     bench_optimize,
@@ -17,7 +17,7 @@ from pipeline.optimize import (
     heuristic_trajectory,
     optimize,
 )
-from pipeline.types import Grasp, Trajectory
+from pipeline.core.types import Grasp, Trajectory
 
 TARGET = np.array([0.45, 0.10, 0.08])
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # x closing, z approach pointing down
@@ -175,7 +175,7 @@ def test_constraints_only_ablation_from_the_heuristic_start():
 
 
 def test_bench_program_matches_the_numpy_evaluator():
-    from pipeline.optimize import BENCH_NAMES, BENCH_PROGRAM, bench_evaluator
+    from pipeline.optimize.solver import BENCH_NAMES, BENCH_PROGRAM, bench_evaluator
 
     ns = {"np": np}
     exec(BENCH_PROGRAM, ns)  # trusted test code; the app runs programs only in the sandbox
@@ -190,7 +190,7 @@ def test_bench_with_an_evaluator_factory():
         from pipeline.constraints import parse_program  # noqa: F401
     except ImportError:
         pytest.skip("pipeline.constraints.parse_program is not available yet")
-    from pipeline.optimize import bench_evaluator
+    from pipeline.optimize.solver import bench_evaluator
 
     seen = []
 

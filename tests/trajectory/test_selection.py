@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from pipeline.context import StageContext
-from pipeline.selection import compress_timesteps, rollout_end_effector, select
-from pipeline.types import Diagnostics, Plausibility, RolloutCost, Violation
+from pipeline.core.context import StageContext
+from pipeline.selection.eq5 import compress_timesteps, rollout_end_effector, select
+from pipeline.core.types import Diagnostics, Plausibility, RolloutCost, Violation
 
 EPS = 2e-3
 

@@ -1,0 +1,392 @@
+"""The app's one link to a robot controller (a Nova 2 or the simulated controller), shared by browsers.
+
+One browser at a time holds the robot: it connected, and only it can dispatch. Every browser sees the
+live state and can press Stop or Emergency stop. When the app is bound beyond loopback, dispatching
+also needs the token printed on the server's terminal. A dispatch runs on its own thread; its result
+becomes a new version of the execute stage (on the app's worker) with the verdict stored in the session.
+"""
+
+from __future__ import annotations
+
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from pipeline.robot.model import Nova2Model
+
+Listener = Callable[[str], None]
+SOURCES = {"simulated controller": "simulated-controller", "real robot": "real-robot"}
+STATUS_PERIOD_S = 0.1  # live state pushed to the browsers at most this often
+
+
+def new_token() -> str:
+    """A dispatch token for a server bound beyond loopback (printed on its terminal)."""
+    return secrets.token_hex(4)
+
+
+@dataclass(frozen=True)
+class LinkStatus:
+    """What the dispatch panel shows about the link."""
+
+    connected: bool
+    holder: int | None  # client id of the browser holding the robot
+    host: str = ""
+    kind: str = ""  # "simulated controller" | "real robot"
+    mode: int | None = None
+    mode_name: str = ""
+    q_deg: tuple[float, ...] | None = None
+    tool_pose: tuple[float, ...] | None = None  # mm, deg
+    errors: str = ""
+    dispatching: bool = False
+    progress: str = ""
+    last_outcome: str = ""
+
+
+class RobotLink:
+    """Args:
+        state: returns the open `AppState` (the trial to dispatch), or None.
+        token: required to dispatch when not None (the app is reachable beyond loopback).
+        model: the Nova 2 model (tool transform included); built on first use by default.
+        config: the dispatch limits (`pipeline.robot.dispatch.DispatchConfig`; None: the defaults).
+    """
+
+    def __init__(self, state: Callable[[], Any], *, token: str | None = None, model: Nova2Model | None = None,
+                 config=None) -> None:
+        self._state = state
+        self.config = config  # a pipeline.robot.dispatch.DispatchConfig; None: its defaults
+        self.token = token
+        self._model = model
+        self._lock = threading.RLock()
+        self._listeners: list[Listener] = []
+        self.client = None
+        self.holder: int | None = None
+        self.host = ""
+        self.kind = ""
+        self.sim = None  # a SimController this link started itself
+        self.follower = None  # the tabletop object following the simulated gripper (sim_loop)
+        self.prepared = None
+        self.dispatcher = None
+        self.last_record = None
+        self.last_error = ""
+        self._progress = ""
+        self._thread: threading.Thread | None = None
+        self._poll_stop = threading.Event()
+        self._poller: threading.Thread | None = None
+
+    # ---- listeners --------------------------------------------------------------------------
+
+    def subscribe(self, fn: Listener) -> Callable[[], None]:
+        with self._lock:
+            self._listeners.append(fn)
+
+        def off() -> None:
+            with self._lock:
+                if fn in self._listeners:
+                    self._listeners.remove(fn)
+        return off
+
+    def _notify(self, kind: str) -> None:
+        with self._lock:
+            fns = list(self._listeners)
+        for fn in fns:
+            try:
+                fn(kind)
+            except Exception as e:  # a broken panel never stops the link
+                self.last_error = f"listener failed: {type(e).__name__}: {e}"
+
+    @property
+    def model(self) -> Nova2Model:
+        if self._model is None:
+            self._model = Nova2Model()
+        return self._model
+
+    # ---- connection -------------------------------------------------------------------------
+
+    def connect(self, client_id: int, host: str, dashboard_port: int = 29999, feedback_port: int = 30004,
+                kind: str | None = None, timeout_s: float = 2.0) -> tuple[bool, str]:
+        """Connect for browser `client_id`, which then holds the robot. Refused while another holds it."""
+        from pipeline.robot.client import DobotClient
+
+        with self._lock:
+            if self.holder is not None and self.holder != client_id:
+                return False, "another browser holds the robot: it must disconnect first"
+            if self.client is not None:
+                return False, f"already connected to {self.host}"
+            kind = kind or ("simulated controller" if host.startswith("127.") or host == "localhost" else "real robot")
+            if kind not in SOURCES:
+                return False, f"controller kind: expected one of {', '.join(SOURCES)}, got {kind!r}"
+            try:
+                client = DobotClient(host, dashboard_port, feedback_port, timeout_s=timeout_s).connect()
+            except Exception as e:
+                return False, f"could not connect to {host}:{dashboard_port}/{feedback_port}: {e}"
+            self.client, self.holder, self.host, self.kind = client, client_id, host, kind
+            self.prepared = None
+            self._poll_stop = threading.Event()
+            self._poller = threading.Thread(target=self._poll, args=(self._poll_stop,), daemon=True,
+                                            name="emboalign-robot-status")
+            self._poller.start()
+        self._notify("holder")
+        return True, f"connected to {host} ({kind})"
+
+    def start_simulator(self, client_id: int) -> tuple[bool, str]:
+        """Start a simulated controller on a free loopback address and connect to it."""
+        from pipeline.robot.simulator import SimController
+
+        with self._lock:
+            if self.holder is not None and self.holder != client_id:
+                return False, "another browser holds the robot: it must disconnect first"
+            if self.sim is None:
+                last = None
+                for k in range(2, 250):
+                    try:
+                        sim = SimController(host=f"127.0.1.{k}")  # 127.0.0.x is left to tests
+                        sim.start()
+                    except OSError as e:
+                        last = e
+                        continue
+                    self.sim = sim
+                    break
+                if self.sim is None:
+                    return False, f"no free loopback address for the simulated controller ({last})"
+            host = self.sim.host
+        return self.connect(client_id, host, kind="simulated controller")
+
+    def disconnect(self, client_id: int | None) -> tuple[bool, str]:
+        """Drop the connection (the holder, or None for the app itself). Stops a running dispatch first."""
+        with self._lock:
+            if self.client is None:
+                return False, "not connected"
+            if client_id is not None and self.holder != client_id:
+                return False, "only the browser that holds the robot can disconnect it"
+            if self.dispatcher is not None and self.dispatching:
+                self.dispatcher.stop()
+            client, self.client, self.holder = self.client, None, None
+            self._poll_stop.set()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=5)
+        try:
+            client.close()
+        except Exception:
+            pass
+        self._notify("holder")
+        return True, "disconnected"
+
+    def client_left(self, client_id: int) -> None:
+        """A browser closed: if it held the robot, stop any motion and let the robot go."""
+        if self.holder == client_id:
+            self.disconnect(client_id)
+
+    def close(self) -> None:
+        if self.follower is not None:
+            self.follower.detach()
+            self.follower = None
+        if self.client is not None:
+            self.disconnect(None)
+        if self.sim is not None:
+            self.sim.stop()
+            self.sim = None
+
+    # ---- live state -------------------------------------------------------------------------
+
+    def _poll(self, stop: threading.Event) -> None:
+        while not stop.wait(STATUS_PERIOD_S):
+            self._notify("status")
+
+    def feedback(self):
+        """The latest feedback packet, or None."""
+        client = self.client
+        if client is None:
+            return None
+        try:
+            return client.latest_feedback(max_age_s=1.0)
+        except Exception:
+            return None
+
+    def current_q(self) -> np.ndarray | None:
+        """The robot's joints (rad) from feedback, or None."""
+        fb = self.feedback()
+        return None if fb is None else np.radians(np.asarray(fb.q_actual, dtype=np.float64))
+
+    @property
+    def dispatching(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def status(self) -> LinkStatus:
+        from pipeline.robot.protocol import ROBOT_MODES
+
+        fb = self.feedback()
+        errors = self.last_error
+        if fb is not None and int(fb.robot_mode) == 9 and self.client is not None and not self.dispatching:
+            try:
+                from pipeline.robot.protocol import alarm_meaning
+
+                alarms = self.client.alarms()
+                errors = "; ".join(f"{a}: {alarm_meaning(a)}" for a in alarms) or "error state (no alarm id)"
+            except Exception as e:
+                errors = f"error state ({e})"
+        rec = self.last_record
+        return LinkStatus(
+            connected=self.client is not None, holder=self.holder, host=self.host, kind=self.kind,
+            mode=None if fb is None else int(fb.robot_mode),
+            mode_name="" if fb is None else str(ROBOT_MODES.get(int(fb.robot_mode), "?")),
+            q_deg=None if fb is None else tuple(float(x) for x in fb.q_actual),
+            tool_pose=None if fb is None else tuple(float(x) for x in fb.tool_vector_actual),
+            errors=errors, dispatching=self.dispatching, progress=self._progress,
+            last_outcome="" if rec is None else f"{rec.outcome}: {rec.reason}")
+
+    # ---- plan, dry run, dispatch ------------------------------------------------------------
+
+    def prepare(self, q_current: np.ndarray | None = None):
+        """Plan the trial from the robot's current joints (or the given ones) and run the pre-flight."""
+        from pipeline.robot import dispatch as dp
+
+        st = self._state()
+        if st is None:
+            raise RuntimeError("no session is open")
+        for stage in ("grasp", "optimize"):
+            if st.output(stage) is None:
+                raise RuntimeError(f"{stage} has not run: press Next step until Optimize is done")
+        q = self.current_q() if q_current is None else np.asarray(q_current, dtype=np.float64)
+        if q is None:
+            from pipeline.robot.simulator import HOME_Q_RAD
+
+            q = HOME_Q_RAD.copy()  # not connected: plan from the home pose (dry run only)
+        calibrated = None
+        if st.session is not None:
+            from emboalign_viz.cli.dispatch import session_calibrated
+
+            calibrated = session_calibrated(st.session, st.trial)
+        prepared = dp.prepare(st.trial, self.model, q, self.config or dp.DispatchConfig(), calibrated=calibrated)
+        with self._lock:
+            self.prepared = prepared
+        self._notify("prepared")
+        return prepared
+
+    def dispatch(self, client_id: int, token: str | None = None) -> tuple[bool, str]:
+        """Send the prepared trial (on a thread). Needs: the holder, the token if required, a passing pre-flight."""
+        from pipeline.robot import dispatch as dp
+
+        with self._lock:
+            if self.client is None:
+                return False, "not connected to a controller"
+            if self.holder != client_id:
+                return False, "another browser holds the robot"
+            if self.token is not None and (token or "").strip() != self.token:
+                return False, "wrong or missing dispatch token (printed on the server's terminal)"
+            if self.dispatching:
+                return False, "a dispatch is already running"
+            prepared = self.prepared
+            if prepared is None:
+                return False, "run the pre-flight first"
+            if not prepared.preflight.ok:
+                return False, "the pre-flight failed: " + "; ".join(c.detail for c in prepared.preflight.failures)
+            self._follow_on_tabletop()
+            self.dispatcher = dp.Dispatcher(self.client, self.model, self.config or dp.DispatchConfig())
+            self._thread = threading.Thread(target=self._run, args=(self.dispatcher, prepared, self.kind),
+                                            name="emboalign-dispatch", daemon=True)
+            self._progress = "starting"
+            self._thread.start()
+        self._notify("dispatch")
+        return True, "dispatching"
+
+    def _follow_on_tabletop(self) -> None:
+        """On our own simulated controller and the embedded tabletop, the grasped object follows the
+        gripper while tool DO1 is on (`pipeline.robot.sim_loop`), so the scene shows it being carried."""
+        if self.follower is not None:
+            self.follower.detach()
+            self.follower = None
+        st = self._state()
+        if self.sim is None or st is None or st.trial.world is None or st.output("grasp") is None:
+            return
+        from pipeline.robot.sim_loop import attach_tabletop
+
+        self.follower = attach_tabletop(self.sim, st.trial.world, st.output("grasp"), model=self.model)
+
+    def _run(self, dispatcher, prepared, kind: str) -> None:
+        def progress(fraction: float, text: str = "") -> None:
+            self._progress = f"{100 * fraction:.0f}% {text}".strip()
+
+        try:
+            record = dispatcher.run(prepared, armed=True, on_progress=progress)
+        except Exception as e:  # reported, never raised into the server
+            self.last_error = f"dispatch failed: {type(e).__name__}: {e}"
+            self._progress = ""
+            self._notify("dispatch")
+            return
+        self.last_record = record
+        self._progress = ""
+        self._store(record, kind)
+        self._notify("dispatch")
+
+    def _store(self, record, kind: str) -> None:
+        from pipeline.robot import dispatch as dp
+
+        st = self._state()
+        if st is None:
+            return
+        host = self.host
+
+        def job() -> None:
+            ex = dp.execution_from_dispatch(st.trial, record, SOURCES[kind], world=st.trial.world)
+            st.trial.record_execution(ex, backend=f"dobot:{host}", note=f"{record.outcome} ({kind})")
+            if st.session is not None:
+                st.session.add_verdict(ex.verdict)
+
+        deadline = time.monotonic() + 120
+        while True:  # the worker may be running a stage: wait for it, never drop what was executed
+            ok, msg = st.submit_edit("store the dispatched execution", job)
+            if ok or "busy" not in msg or time.monotonic() > deadline:
+                break
+            st.wait_idle(5)
+        if not ok:
+            self.last_error = f"could not store the execution: {msg}"
+
+    def stop(self) -> tuple[bool, str]:
+        """Stop motion now (any browser may)."""
+        d, c = self.dispatcher, self.client
+        if d is not None and self.dispatching:
+            d.stop()
+            return True, "stopping the dispatch"
+        if c is None:
+            return False, "not connected"
+        try:
+            c.stop()
+        except Exception as e:
+            return False, f"Stop failed: {e}"
+        return True, "sent Stop()"
+
+    def emergency_stop(self) -> tuple[bool, str]:
+        """Emergency stop (any browser may); recover with EmergencyStop(0), ClearError, EnableRobot."""
+        d, c = self.dispatcher, self.client
+        if c is None:
+            return False, "not connected"
+        try:
+            if d is not None and self.dispatching:
+                d.emergency_stop()
+            else:
+                c.emergency_stop(True)
+        except Exception as e:
+            return False, f"EmergencyStop failed: {e}"
+        return True, "sent EmergencyStop(1)"
+
+    def recover(self) -> tuple[bool, str]:
+        """Release the emergency stop, clear the error and enable the arm again."""
+        c = self.client
+        if c is None:
+            return False, "not connected"
+        try:
+            try:
+                c.emergency_stop(False)
+            except Exception:
+                pass  # not pressed
+            c.clear_error()
+            c.enable()
+        except Exception as e:
+            return False, f"recovery failed: {e}"
+        self.last_error = ""
+        return True, "released the emergency stop, cleared the error, enabled the arm"

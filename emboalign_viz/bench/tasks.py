@@ -1,0 +1,156 @@
+"""Benchmarks: the component ablation over the six tasks, and the two speed benchmarks.
+
+Speed benchmarks print a ratio against a baseline measured in the same run; nothing here asserts a
+time.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter, defaultdict
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+from pipeline.graph.ablation import VARIANTS, roc_auc, rollout_rows, run_variants
+from pipeline.core.config import TASKS, PipelineConfig
+
+from emboalign_viz.runner import run_headless
+
+SHORT = {"stack": "Stack", "press": "Press", "hammer": "Ham.", "place-securely": "Place",
+         "open-lid": "Open", "pour": "Pour"}
+
+
+def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | None = None,
+                base_seed: int = 0, progress=None, n_rollouts: int | None = None,
+                n_frames: int | None = None) -> dict[str, Any]:
+    """Run the four ablation variants on `trials` seeded scenes per task.
+
+    Each trial runs the full pipeline once with every rollout lifted (the accepted rollout is the
+    same as with sequential lifting; lifting all gives the defect statistics), then the other
+    variants reuse its rollouts, scores and lifting. Sessions are tagged "benchmark".
+    """
+    progress = progress or (lambda text: sys.stderr.write(text + "\n"))
+    table: dict[str, dict[str, list[bool]]] = {v: defaultdict(list) for v in VARIANTS}
+    rows_all: list[dict[str, Any]] = []
+    trials_out: list[dict[str, Any]] = []
+    clean_accepted = accepted_trials = 0
+    t0 = time.perf_counter()
+    for task in tasks:
+        for k in range(trials):
+            seed = base_seed + k
+            cfg = replace(PipelineConfig(task=task, seed=seed), lift_all=True)
+            if n_rollouts is not None:
+                cfg = replace(cfg, n_rollouts=n_rollouts)
+            if n_frames is not None:
+                cfg = replace(cfg, n_frames=n_frames)
+            captured: dict[str, Any] = {}
+
+            def hook(trial, session, captured=captured):
+                outcomes = run_variants(trial)
+                labels = tuple(trial.sim_private.labels)
+                rows = rollout_rows(trial, labels)
+                captured["outcomes"] = outcomes
+                captured["rows"] = rows
+                session.save_json("benchmark.json", {
+                    "variants": {v: asdict(o) for v, o in outcomes.items()},
+                    "rollouts": [asdict(r) for r in rows],
+                })
+
+            summary = run_headless(cfg, store=store, tags=("benchmark",), rerun=False, trial_hook=hook)
+            outcomes = captured["outcomes"]
+            for v in VARIANTS:
+                table[v][task].append(bool(outcomes[v].success))
+            acc = summary["accepted"]
+            if acc is not None:
+                accepted_trials += 1
+                label = next(r.label for r in captured["rows"] if r.rollout == acc)
+                clean_accepted += label == "clean"
+            for r in captured["rows"]:
+                rows_all.append({"task": task, "seed": seed, **asdict(r)})
+            trials_out.append({"task": task, "seed": seed, "session": summary["session"], "accepted": acc,
+                               "variants": {v: outcomes[v].success for v in VARIANTS}})
+            progress(f"bench tasks: {task} seed {seed}: accepted {acc}, "
+                     + ", ".join(f"{v} {'ok' if outcomes[v].success else 'fail'}" for v in VARIANTS))
+    return {
+        "tasks": list(tasks),
+        "trials": trials,
+        "table": {v: {t: sum(table[v][t]) for t in tasks} for v in VARIANTS},
+        "average": {v: 100.0 * sum(sum(table[v][t]) for t in tasks) / (trials * len(tasks)) for v in VARIANTS},
+        "defects": defect_statistics(rows_all),
+        "clean_accepted": {"trials_with_acceptance": accepted_trials, "clean": clean_accepted,
+                           "rate": None if accepted_trials == 0 else clean_accepted / accepted_trials},
+        "per_trial": trials_out,
+        "wall_s": round(time.perf_counter() - t0, 2),
+    }
+
+
+def defect_statistics(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per injected defect type: how often selection rejected it, by which criterion, s_vis AUC."""
+    by_label: dict[str, list[dict]] = defaultdict(list)
+    for r in rows:
+        by_label[r["label"]].append(r)
+    clean_scores = [r["s_vis"] for r in by_label.get("clean", [])]
+    out: dict[str, Any] = {}
+    for label, rs in sorted(by_label.items()):
+        criteria = Counter(r["criterion"].split(":")[0] for r in rs)
+        constraints = Counter(r["criterion"].split(":", 1)[1] for r in rs if r["criterion"].startswith("constraint:"))
+        rejected_by_cost = sum(1 for r in rs if r["criterion"].startswith("constraint:"))
+        out[label] = {
+            "count": len(rs),
+            "accepted": sum(1 for r in rs if r["status"] == "accepted"),
+            "rejected_by_constraints": rejected_by_cost,
+            "rejected_by_diagnostics": criteria.get("diagnostic", 0),
+            "passed_constraints_ranked_below": criteria.get("ranked-below", 0),
+            "by_constraint": dict(constraints.most_common()),
+            "s_vis_auc_vs_clean": None if label == "clean" else roc_auc([r["s_vis"] for r in rs], clean_scores),
+        }
+    defective = [r["s_vis"] for r in rows if r["label"] != "clean"]
+    out["_all_defects"] = {"s_vis_auc_vs_clean": roc_auc(defective, clean_scores), "count": len(defective)}
+    return out
+
+
+def format_bench_tasks(result: dict[str, Any]) -> str:
+    tasks = result["tasks"]
+    k = result["trials"]
+    head = f"{'Variant':<18}" + "".join(f"{SHORT.get(t, t):>8}" for t in tasks) + f"{'Avg.':>9}"
+    lines = [f"Component ablation: successes out of {k} per task (embedded tabletop)", head, "-" * len(head)]
+    names = {"constraints-only": "Constr.-only", "video-only": "Video-only", "+selection": "+ Selection",
+             "+opt": "+ Opt"}
+    for v in VARIANTS:
+        lines.append(f"{names[v]:<18}" + "".join(f"{result['table'][v][t]:>6}/{k}" for t in tasks)
+                     + f"{result['average'][v]:>8.1f}%")
+    lines += ["", "Selection against the injected defects (all rollouts lifted):",
+              f"{'defect':<18}{'count':>6}{'accepted':>9}{'rej.cost':>9}{'rej.diag':>9}{'ranked<':>8}"
+              f"{'AUC s_vis':>10}  rejecting constraints"]
+    for label, d in result["defects"].items():
+        if label.startswith("_"):
+            continue
+        auc = "-" if d["s_vis_auc_vs_clean"] is None else f"{d['s_vis_auc_vs_clean']:.2f}"
+        cons = ", ".join(f"{n} x{c}" for n, c in list(d["by_constraint"].items())[:3])
+        lines.append(f"{label:<18}{d['count']:>6}{d['accepted']:>9}{d['rejected_by_constraints']:>9}"
+                     f"{d['rejected_by_diagnostics']:>9}{d['passed_constraints_ranked_below']:>8}{auc:>10}  {cons}")
+    all_auc = result["defects"].get("_all_defects", {}).get("s_vis_auc_vs_clean")
+    ca = result["clean_accepted"]
+    lines.append(f"s_vis ROC AUC, all defects vs clean: {'-' if all_auc is None else f'{all_auc:.2f}'}")
+    rate = "-" if ca["rate"] is None else f"{100 * ca['rate']:.0f}%"
+    lines.append(f"accepted rollout was clean in {ca['clean']}/{ca['trials_with_acceptance']} trials with an "
+                 f"acceptance ({rate})")
+    lines.append(f"wall {result['wall_s']:.0f} s")
+    return "\n".join(lines)
+
+
+def bench_optimize_cli(T: int = 48) -> dict[str, Any]:
+    """Eq. 6 through the real constraint sandbox, ours against SciPy SLSQP with finite differences."""
+    from pipeline.constraints import Sandbox
+    from emboalign_viz.bench.optimize import bench_optimize
+
+    with Sandbox() as sb:
+        return bench_optimize(T=T, evaluator_factory=lambda program, grasped: sb.evaluator(program, grasped))
+
+
+def bench_rescore_cli(n: int = 32, t: int = 48) -> dict[str, Any]:
+    from emboalign_viz.bench.rescore import bench_rescore
+
+    return bench_rescore(n=n, t=t)

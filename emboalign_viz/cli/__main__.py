@@ -1,0 +1,5 @@
+import sys
+
+from emboalign_viz.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,117 @@
+"""`emboalign-viz dispatch`: send a stored session's trial to a Dobot controller, headless.
+
+`dispatch_session` is what the command calls and what tests call directly. It opens the session,
+prepares the trial from the robot's current joints, prints the pre-flight, and only when armed sends
+it; the result is stored as a new version of the session's "execute" stage (backend "dobot:<host>"),
+plus a verdict when there was a success check to make.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+
+def default_source(host: str) -> str:
+    """"simulated-controller" for a loopback host (the `robot-sim` simulator), else "real-robot"."""
+    try:
+        addr = ipaddress.ip_address(socket.gethostbyname(host))
+    except (OSError, ValueError):
+        return "real-robot"
+    return "simulated-controller" if addr.is_loopback else "real-robot"
+
+
+def session_calibrated(session, trial) -> bool:
+    """Whether the session's camera is placed in the robot's frame: the embedded tabletop always is; an
+    imported session only when the manifest does not mark it camera-framed (DESIGN: imported without
+    extrinsics) and its camera-to-world transform is not the identity (a camera-framed scene's is)."""
+    if trial.world is not None:
+        return True
+    obs = trial.outputs.get("observation")
+    if obs is None or session.manifest.get("camera_framed", False):
+        return False
+    return not np.allclose(np.asarray(obs.camera.T_world_cam), np.eye(4))
+
+
+def _check_lines(prepared) -> list[str]:
+    return [f"  [{'ok' if c.ok else 'FAIL'}] {c.name}: {c.detail}" for c in prepared.preflight.checks]
+
+
+def dispatch_session(path: Path, host: str, *, arm: bool = False, dashboard_port: int = 29999,
+                     feedback_port: int = 30004, source: str | None = None, config=None,
+                     out: Callable[[str], None] = print) -> dict[str, Any]:
+    """Prepare (and with `arm`, send) the trial of the session at `path` to the controller at `host`.
+
+    Args:
+        source: the verdict source, "simulated-controller" or "real-robot" (default by `default_source`).
+            Only a simulated controller on an embedded-tabletop session is judged by the tabletop.
+        config: a `DispatchConfig` (default limits).
+
+    Returns:
+        A JSON-able summary: preflight checks, what would be sent, and when sent the outcome, the
+        stored execute version and the verdict.
+    """
+    from emboalign_viz.app.state import trial_from_session
+    from emboalign_viz.store.sessions import Session
+    from pipeline.robot.client import DobotClient
+    from pipeline.robot.dispatch import DispatchConfig, Dispatcher, execution_from_dispatch, prepare
+    from pipeline.robot.model import Nova2Model
+
+    config = config or DispatchConfig()
+    source = source or default_source(host)
+    session = Session.load(Path(path))
+    trial = trial_from_session(session)
+    model = Nova2Model()
+    result: dict[str, Any] = {"session": str(session.path), "host": host, "armed": bool(arm), "source": source}
+    try:
+        with DobotClient(host, dashboard_port, feedback_port) as client:
+            q_now = client.latest_feedback(0.5).q_actual_rad
+            prepared = prepare(trial, model, q_now, config, calibrated=session_calibrated(session, trial))
+            out(f"dispatch {session.path.name} -> dobot:{host} ({source})")
+            for line in prepared.summary:
+                out("  " + line)
+            out("pre-flight:")
+            for line in _check_lines(prepared):
+                out(line)
+            result["summary"] = list(prepared.summary)
+            result["preflight"] = {"ok": prepared.preflight.ok, "checks": [
+                {"name": c.name, "ok": c.ok, "detail": c.detail, "waypoint": c.waypoint}
+                for c in prepared.preflight.checks]}
+            if not arm:
+                out("not armed: nothing sent (add --arm to send)")
+                result["outcome"] = None
+                return result
+            t0 = time.perf_counter()
+            record = Dispatcher(client, model, config).run(
+                prepared, armed=True, on_progress=lambda f, msg: out(f"  {f * 100:5.1f} %  {msg}"))
+            duration = time.perf_counter() - t0
+    finally:
+        trial.close()
+    out(f"outcome: {record.outcome}: {record.reason}")
+    result.update(outcome=record.outcome, reason=record.reason,
+                  max_tracking_error_rad=record.max_tracking_error_rad, n_sent=int(len(record.t_sent)))
+    if record.outcome == "refused":
+        return result
+    world = trial.world if source == "simulated-controller" else None
+    execution = execution_from_dispatch(trial, record, source, world, model=model)
+    saved = session.save_output(
+        "execute", execution, backend=f"dobot:{host}", duration_s=duration,
+        params={"host": host, "source": source, "servo_period_s": config.servo_period_s,
+                "max_tracking_error_rad": config.max_tracking_error_rad},
+        note=f"dispatch {record.outcome}: {record.reason}")
+    result["execute_version"] = saved.version
+    verdict = execution.verdict
+    result["verdict"] = {"success": verdict.success, "source": verdict.source, "reason": verdict.reason,
+                         "judged": bool(verdict.details.get("judged", False))}
+    if verdict.details.get("judged", False):
+        opt = session.latest_record("optimize", "done")
+        result["verdict_index"] = session.add_verdict(verdict, author=f"dobot:{host}",
+                                                      trajectory_version=None if opt is None else opt.version)
+    out(f"verdict: {'SUCCESS' if verdict.success else 'FAILURE'} ({verdict.source}): {verdict.reason}"
+        if result["verdict"]["judged"] else f"verdict: {verdict.reason}")
+    return result

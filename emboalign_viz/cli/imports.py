@@ -1,0 +1,265 @@
+"""`emboalign-viz import`: a session from a real RGB-D scene on disk (docs/import.md).
+
+`import_scene` is what the command calls and what tests call directly. It validates every input
+before anything is written, then creates a session and runs the stages the files answer through the
+usual `SessionRecorder`: observation, keypoints (when masks are given), the imported constraint
+program, rollouts (when a folder of videos is given). How the videos were resampled, and where the
+rollout videos and depth files live, is stored as ``import/rollouts.json``; `restore_import_backends`
+reads it back so that a reopened session (`app_state.trial_from_session`) can run the later stages.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from pipeline.core.config import PipelineConfig
+from pipeline.core.context import StageContext
+from pipeline.observation.files import SceneImportError, depth_points, load_scene
+
+SCENE_JSON = "import/scene.json"
+ROLLOUTS_JSON = "import/rollouts.json"
+
+
+def import_scene(
+    *,
+    rgb: str | Path,
+    depth: str | Path,
+    intrinsics: str | Path,
+    instruction: str,
+    depth_format: str = "png-mm",
+    size: str | tuple[int, int] | None = None,
+    extrinsics: str | Path | None = None,
+    rollouts: str | Path | None = None,
+    rollout_depth: str | Path | None = None,
+    masks: Sequence[str | Path] = (),
+    constraints: str | Path | None = None,
+    store: str | Path | None = None,
+    frames: int | None = None,
+    seed: int = 0,
+    quiet_progress: bool = True,
+    sam_prompts: str | Path | None = None,
+    sam_checkpoint: str | None = None,
+    backends=None,
+    sam_model=None,
+) -> dict[str, Any]:
+    """Import a scene into a new session and return the summary that ``--json`` prints.
+
+    Args:
+        rgb, depth, intrinsics, extrinsics, masks: the scene's files (formats in `pipeline.observation.files`).
+        instruction: the language instruction.
+        depth_format: "png-mm" | "npy-m" | "raw-u16-mm"; size: "WxH" for raw depth.
+        rollouts: a folder of rollout videos (`FolderVideos`); rollout_depth: their depth files (`FileDepth`).
+        constraints: a constraint program (.py) or a ReKep folder.
+        store: the session store (default ./sessions or $EMBOALIGN_SESSIONS).
+        frames: T, frames per rollout after resampling (default `PipelineConfig.n_frames`).
+        seed: the trial's seed.
+        sam_prompts: a JSON file of SAM / SAM2 prompts, `[{"name": ..., "box": [u0, v0, u1, v1]} or
+            {"name": ..., "points": [[u, v], ...], "labels": [1, ...]}]`: the masks come from SAM
+            (`pipeline.observation.sam`) instead of `masks`; sam_checkpoint: its weights (local path / HF cache).
+        backends: a `pipeline.graph.backends.BackendChoice` for the later stages, stored in the session.
+        sam_model: an already built SAM model (tests).
+
+    Raises:
+        SceneImportError (a ValueError) naming the file, the field and the fix, before any session exists.
+    """
+    from emboalign_viz.progress import TerminalProgress
+    from emboalign_viz.runner import SessionRecorder, load_program_file, resolve_store
+    from emboalign_viz.store.sessions import SessionStore
+    from pipeline.depth.files import FileDepth
+    from pipeline.graph.trial import Trial
+    from pipeline.rollouts.folder import FolderVideos
+
+    t0 = time.perf_counter()
+    scene = load_scene(rgb, depth, intrinsics, instruction, depth_format=depth_format, size=size,
+                       extrinsics=extrinsics, masks=masks)
+    obs = scene.observation
+    H, W = obs.rgb.shape[:2]
+    sam_backend = None
+    if sam_prompts is not None:
+        if masks:
+            raise SceneImportError(sam_prompts, "sam prompts", "give either --masks or --sam, not both")
+        obs, sam_backend = _sam_masks(obs, Path(sam_prompts), sam_checkpoint, sam_model)
+
+    videos = probes = depth_backend = None
+    if rollouts is not None:
+        videos = FolderVideos(rollouts)
+        probes = videos.probe()
+    stems = [Path(p["file"]).stem for p in probes] if probes else None
+    if rollout_depth is not None:
+        if videos is None:
+            raise SceneImportError(rollout_depth, "rollout depth",
+                                   "depth files without --rollouts: give the videos too")
+        depth_backend = FileDepth(rollout_depth, order=_depth_order(Path(rollout_depth), stems))
+        for i in range(len(probes)):
+            depth_backend.entry(i)
+    program = None
+    if constraints is not None:
+        if not Path(constraints).exists():
+            raise SceneImportError(constraints, "constraints",
+                                   "no such file or folder (a .py program or a ReKep folder)")
+        program = load_program_file(Path(constraints))
+
+    defaults = PipelineConfig()
+    cfg = PipelineConfig(seed=int(seed), width=int(W), height=int(H),
+                         n_rollouts=len(probes) if probes else defaults.n_rollouts,
+                         n_frames=int(frames) if frames is not None else defaults.n_frames)
+    cfg.validate()
+
+    store_obj = SessionStore(resolve_store(None if store is None else Path(store)))
+    session = store_obj.create(cfg, obs.instruction, tags=("imported",), task=None)
+    if scene.camera_framed:
+        session.set_camera_framed(True)
+    if backends is not None and not backends.is_embedded:
+        session.set_backends(backends.to_dict())
+    session.save_json(SCENE_JSON, {
+        "rgb": str(Path(rgb).resolve()), "depth": str(Path(depth).resolve()), "depth_format": depth_format,
+        "intrinsics": str(Path(intrinsics).resolve()),
+        "extrinsics": None if extrinsics is None else str(Path(extrinsics).resolve()),
+        "camera_framed": scene.camera_framed, "masks": [str(Path(m).resolve()) for m in masks],
+        "instance_names": {str(k): v for k, v in obs.instance_names.items()},
+        "constraints": None if constraints is None else str(Path(constraints).resolve()),
+        "sam_prompts": None if sam_prompts is None else str(Path(sam_prompts).resolve()),
+        "masks_backend": sam_backend or ("files" if masks else None),
+    })
+
+    progress = TerminalProgress(quiet=quiet_progress)
+    trial = Trial(cfg, observation=obs)
+    if videos is not None:
+        trial.backends.video = videos
+    if depth_backend is not None:
+        trial.backends.depth = depth_backend
+    if backends is not None and not backends.is_embedded:
+        from dataclasses import replace as _replace
+
+        from pipeline.graph.backends import apply_choice
+
+        apply_choice(trial, _replace(backends, **({"video": "embedded"} if videos is not None else {}),
+                                     **({"depth": "embedded"} if depth_backend is not None else {})))
+        if videos is not None:
+            trial.backends.video = videos
+        if depth_backend is not None:
+            trial.backends.depth = depth_backend
+    trial.on_record = SessionRecorder(trial, session, None, None if quiet_progress else progress)
+    errors: list[str] = []
+    try:
+        if program is not None:
+            source, meta = program
+            trial.set_program(source, origin="import", backend=f"file:{Path(constraints).name}", metadata=meta)
+        todo = ["observation"] + (["keypoints"] if obs.instance_names else []) + (["rollouts"] if videos else [])
+        for stage in todo:
+            progress.begin(stage)
+            rec = trial.run_stage(stage, StageContext(on_progress=progress))
+            if rec.state != "done":
+                errors.append(f"{stage}: {rec.state}: {rec.error or rec.note}")
+        if videos is not None and videos.last_resampling is not None:
+            session.save_json(ROLLOUTS_JSON, {
+                **videos.last_resampling,
+                "depth_folder": None if depth_backend is None else str(Path(rollout_depth).resolve()),
+                "depth_order": None if depth_backend is None else depth_backend.order,
+            })
+    finally:
+        trial.close()
+
+    pts = depth_points(obs)
+    valid = obs.depth[obs.depth > 0]
+    kp = trial.outputs.get("keypoints")
+    rs = trial.outputs.get("rollouts")
+    prog = trial.program
+    return {
+        "session": str(session.path),
+        "session_id": session.session_id,
+        "width": int(W),
+        "height": int(H),
+        "points": int(pts.shape[0]),
+        "depth_median_m": round(float(np.median(valid)), 6),
+        "depth_format": depth_format,
+        "camera_framed": bool(scene.camera_framed),
+        "masks": len(obs.instance_names),
+        "objects": dict(sorted(obs.instance_names.items())),
+        "keypoints": 0 if kp is None else int(kp.count),
+        "constraints": None if prog is None else int(prog.version),
+        "rollouts": 0 if rs is None else int(rs.count),
+        "frames": int(cfg.n_frames),
+        "resampling": ROLLOUTS_JSON if videos is not None else None,
+        "backends": {s: r.backend for s, r in trial.records.items() if r.backend},
+        "stages": {s: trial.state(s) for s in trial.records},
+        "errors": errors,
+        "wall_s": round(time.perf_counter() - t0, 3),
+    }
+
+
+def _depth_order(folder: Path, stems: list[str] | None) -> list[str] | None:
+    """Match depth entries to videos by name when every video has a same-named entry, else by order."""
+    if not stems or not folder.is_dir():
+        return None
+    names = {p.stem for p in folder.iterdir()} | {p.name for p in folder.iterdir()}
+    return list(stems) if all(s in names for s in stems) else None
+
+
+def restore_import_backends(session, trial) -> bool:
+    """Re-create an imported session's video and depth backends on a rebuilt trial; False if none."""
+    if not (session.path / ROLLOUTS_JSON).is_file():
+        return False
+    from pipeline.depth.files import FileDepth
+    from pipeline.rollouts.folder import FolderVideos
+
+    data = session.load_json(ROLLOUTS_JSON)
+    trial.backends.video = FolderVideos(data["folder"])
+    if data.get("depth_folder"):
+        trial.backends.depth = FileDepth(data["depth_folder"], order=data.get("depth_order"))
+    return True
+
+
+def format_import(result: dict[str, Any]) -> str:
+    """The human-readable end of `emboalign-viz import`."""
+    framed = " (camera-framed: no extrinsics, not dispatchable until calibrated)" if result["camera_framed"] else ""
+    objects = f": {', '.join(result['objects'].values())}" if result["objects"] else ""
+    lines = ["", f"session   {result['session']}",
+             f"scene     {result['width']}x{result['height']}, {result['points']} depth points, "
+             f"median depth {result['depth_median_m']:.3f} m{framed}",
+             f"masks     {result['masks']} objects{objects}",
+             f"keypoints {result['keypoints']}",
+             f"program   {'none' if result['constraints'] is None else 'version ' + str(result['constraints'])}",
+             f"rollouts  {result['rollouts']}" + (f" x {result['frames']} frames (resampling in "
+                                                  f"{result['resampling']})" if result["rollouts"] else "")]
+    for e in result["errors"]:
+        lines.append(f"error     {e}")
+    return "\n".join(lines)
+
+
+def _sam_masks(obs, prompts_file: Path, checkpoint: str | None, model=None):
+    """The observation with instance masks from SAM / SAM2 prompted as the JSON file says."""
+    import json
+    from dataclasses import replace as _replace
+
+    from pipeline.observation.sam import MaskPrompt, SamSegmenter, SegmentationConfig
+
+    try:
+        items = json.loads(prompts_file.read_text())
+    except (OSError, ValueError) as e:
+        raise SceneImportError(prompts_file, "sam prompts", f"unreadable JSON ({e})")
+    if not isinstance(items, list) or not items:
+        raise SceneImportError(prompts_file, "sam prompts", "expected a non-empty list of {name, box | points}")
+    prompts = []
+    for k, it in enumerate(items):
+        if not isinstance(it, dict) or not isinstance(it.get("name"), str) or not ("box" in it or "points" in it):
+            raise SceneImportError(prompts_file, f"[{k}]", 'expected {"name": str, "box": [u0,v0,u1,v1]} '
+                                                            'or {"name": str, "points": [[u, v], ...]}')
+        try:
+            prompts.append(MaskPrompt(
+                name=it["name"], box=tuple(float(x) for x in it["box"]) if it.get("box") is not None else None,
+                points=tuple((float(u), float(v)) for u, v in it.get("points", ())),
+                labels=tuple(int(x) for x in it.get("labels", ()))))
+        except (TypeError, ValueError) as e:
+            raise SceneImportError(prompts_file, f"[{k}]", f"numbers expected ({e})")
+    cfg = SegmentationConfig(**({"checkpoint": checkpoint} if checkpoint else {}))
+    try:
+        seg = SamSegmenter(cfg, model=model).segment(obs.rgb, prompts)
+    except ValueError as e:
+        raise SceneImportError(prompts_file, "sam prompts", str(e))
+    names = {int(i): str(n) for i, n in seg.instance_names.items()}
+    return _replace(obs, instance_masks=seg.instance_masks, instance_names=names), seg.backend

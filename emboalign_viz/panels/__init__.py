@@ -1,7 +1,0 @@
-"""Panels of the viser app: each owns one GUI folder or scene subtree and redraws from the store."""
-
-from emboalign_viz.panels.rollouts import RolloutsPanel
-from emboalign_viz.panels.scene import ClientScene, SharedScene, TimeControls
-from emboalign_viz.panels.stages import StageBar
-
-__all__ = ["ClientScene", "RolloutsPanel", "SharedScene", "StageBar", "TimeControls"]

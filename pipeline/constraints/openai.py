@@ -1,0 +1,532 @@
+"""The constraints stage's real backend: an OpenAI-compatible chat API writes the constraint program.
+
+`OpenAIChatVLM` sends the keypoint-annotated image (PNG, as a base64 data URL) and the instruction
+with a prompt in the style of ReKep and the paper (Sec. III-A): constraints are Python functions
+over the numbered keypoints, grouped in stages, with sub-goal (goal) and path scopes. It extracts
+the program from the answer's ```python block, validates it through the constraint sandbox
+(`pipeline.constraints.parse_program`, then one evaluation by `check_program`) and returns a
+`pipeline.rollouts.base.VlmAnswer` whose metadata keeps the prompt, the raw answer and every problem
+found, so that a bad program is shown and edited rather than lost.
+
+It speaks plain HTTP through `urllib` (no client library): any server with `POST
+{base_url}/chat/completions` works (OpenAI, vLLM, SGLang, Ollama, LM Studio). The API key is sent
+only in the Authorization header; it is never logged and is masked in every error message.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import http.client
+import ipaddress
+import json
+import logging
+import os
+import re
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from pipeline.constraints.sandbox import whitelist as W
+from pipeline.constraints import check_program, parse_program
+from pipeline.core.context import StageContext
+from pipeline.rollouts.base import VlmAnswer
+from pipeline.core.types import Keypoints, Observation
+
+log = logging.getLogger(__name__)
+
+ENV_API_KEY = ("EMBOALIGN_VLM_API_KEY", "OPENAI_API_KEY")  # first one set wins
+ENV_BASE_URL = "EMBOALIGN_VLM_BASE_URL"
+ENV_MODEL = "EMBOALIGN_VLM_MODEL"
+DEFAULT_BASE_URL = "https://api.openai.com/v1"
+DEFAULT_MODEL = "gpt-4o"
+MAX_RESPONSE_BYTES = 8 * 1024 * 1024
+
+
+class VlmError(RuntimeError):
+    """The VLM server could not be asked, or its answer holds no program.
+
+    Attributes:
+        url: The endpoint that was called.
+        raw_answer: What came back (the message text, or the body when it was not a chat
+            completion); None when nothing came back.
+        status: The HTTP status, when there was one.
+        prompt: The prompt that was sent.
+    """
+
+    def __init__(self, message: str, *, url: str, raw_answer: str | None = None, status: int | None = None,
+                 prompt: str | None = None):
+        super().__init__(message)
+        self.url = url
+        self.raw_answer = raw_answer
+        self.status = status
+        self.prompt = prompt
+
+
+@dataclass(frozen=True)
+class OpenAIChatConfig:
+    """Where and how to ask the VLM. Build it with `from_env` to read flags and environment."""
+
+    base_url: str = DEFAULT_BASE_URL  # up to and including the API version, e.g. http://host:8000/v1
+    model: str = DEFAULT_MODEL
+    api_key: str | None = field(default=None, repr=False)  # None: no Authorization header (local servers)
+    timeout_s: float = 120.0  # the whole request: connect, send, wait and read
+    max_tokens: int = 2048
+    temperature: float = 0.0
+    include_positions: bool = True  # also list each keypoint's object and 3D position in the prompt
+    check_in_sandbox: bool = True  # evaluate the parsed program once in the sandbox (catches run-time errors)
+
+    def __post_init__(self) -> None:
+        parts = urllib.parse.urlsplit(self.base_url)
+        if parts.scheme not in ("http", "https") or not parts.netloc:
+            raise ValueError(f"OpenAIChatConfig.base_url: expected an http(s) URL such as {DEFAULT_BASE_URL}, "
+                             f"got {self.base_url!r}")
+        if not self.model:
+            raise ValueError("OpenAIChatConfig.model: expected a model name, got an empty string")
+        if not self.timeout_s > 0:
+            raise ValueError(f"OpenAIChatConfig.timeout_s: expected > 0 seconds, got {self.timeout_s}")
+        if self.max_tokens < 1:
+            raise ValueError(f"OpenAIChatConfig.max_tokens: expected >= 1, got {self.max_tokens}")
+
+    @property
+    def endpoint(self) -> str:
+        """The chat completions URL."""
+        return _base(self.base_url) + "/chat/completions"
+
+    @classmethod
+    def from_env(
+        cls,
+        *,
+        base_url: str | None = None,
+        model: str | None = None,
+        api_key: str | None = None,
+        timeout_s: float | None = None,
+        max_tokens: int | None = None,
+        temperature: float | None = None,
+        environ: Mapping[str, str] | None = None,
+    ) -> "OpenAIChatConfig":
+        """A config from flags (the arguments), else the environment, else the defaults.
+
+        Environment: `EMBOALIGN_VLM_BASE_URL`, `EMBOALIGN_VLM_MODEL`, and the key from
+        `EMBOALIGN_VLM_API_KEY` or else `OPENAI_API_KEY`.
+        """
+        env = os.environ if environ is None else environ
+        key = api_key if api_key is not None else next((env[k] for k in ENV_API_KEY if env.get(k)), None)
+        d = cls()
+        return cls(
+            base_url=_base(base_url or env.get(ENV_BASE_URL) or d.base_url),
+            model=model or env.get(ENV_MODEL) or d.model,
+            api_key=key or None,
+            timeout_s=d.timeout_s if timeout_s is None else float(timeout_s),
+            max_tokens=d.max_tokens if max_tokens is None else int(max_tokens),
+            temperature=d.temperature if temperature is None else float(temperature),
+        )
+
+
+def _base(url: str) -> str:
+    """The base URL without a trailing slash or a pasted `/chat/completions`."""
+    url = url.strip().rstrip("/")
+    return url[: -len("/chat/completions")] if url.endswith("/chat/completions") else url
+
+
+# ------------------------------------------------------------------------------------------ prompt
+
+_EXAMPLE = '''# Stage 1: grasp the mug by its handle (keypoint 4).
+# Stage 2: carry the mug upright until it is above the plate (keypoints 7, 8), then release it.
+def stage1_subgoal_constraint1(end_effector, keypoints):
+    """The gripper is at the mug's handle."""
+    return np.linalg.norm(end_effector - keypoints[4]) - 0.01
+
+
+def stage2_subgoal_constraint1(end_effector, keypoints):
+    """The mug's bottom (keypoint 2) is 2 cm above the plate's centre."""
+    plate = (keypoints[7] + keypoints[8]) / 2.0
+    return np.linalg.norm(keypoints[2] - (plate + np.array([0.0, 0.0, 0.02]))) - 0.015
+
+
+def stage2_path_constraint1(end_effector, keypoints):
+    """The mug stays upright: its rim (keypoint 5) stays above its bottom (keypoint 2)."""
+    axis = keypoints[5] - keypoints[2]
+    return np.linalg.norm(axis[:2]) - 0.3 * np.linalg.norm(axis)
+
+
+def stage2_path_constraint2(end_effector, keypoints):
+    """The mug stays in the gripper."""
+    return get_grasping_cost_by_keypoint_idx(4)
+
+
+num_stages = 2
+grasp_keypoints = [4, -1]
+release_keypoints = [-1, 4]'''
+
+
+def _wrap(names: list[str], width: int = 96, indent: str = "  ") -> str:
+    lines, line = [], indent
+    for n in names:
+        if len(line) + len(n) + 1 > width and line.strip():
+            lines.append(line.rstrip())
+            line = indent
+        line += n + " "
+    lines.append(line.rstrip())
+    return "\n".join(lines)
+
+
+def _is_camera_framed(observation: Observation) -> bool:
+    return bool(np.allclose(np.asarray(observation.camera.T_world_cam, dtype=np.float64), np.eye(4)))
+
+
+def build_prompt(instruction: str, keypoints: Keypoints, *, camera_framed: bool = False,
+                 include_positions: bool = True) -> str:
+    """The text sent with the annotated keypoint image (ReKep / EmboAlign style).
+
+    Args:
+        instruction: The task in words.
+        keypoints: The proposed keypoints; their indices are the labels in the image.
+        camera_framed: Positions are in the camera frame (a scene imported without extrinsics).
+        include_positions: List each keypoint's object and 3D position (metres) under the image.
+    """
+    K = keypoints.count
+    if camera_framed:
+        frame = ("Positions are in metres in the camera frame (OpenCV convention: x to the right in the image, "
+                 "y down in the image, z forward along the viewing direction); there is no robot base frame.")
+    else:
+        frame = "Positions are in metres in the robot base frame: x and y span the table, z points up."
+    parts = [
+        "You write the constraints of a robot manipulation task as Python code.",
+        "",
+        "## The scene",
+        "The image is the robot camera's view of the scene. Numbered keypoints are drawn on the task-relevant "
+        "objects: each is a white box with a red number, centred on the point it marks. The numbers are "
+        f"0-based indices into the `keypoints` array; there are {K} keypoints (0 to {K - 1}). {frame}",
+    ]
+    if include_positions and K:
+        parts += ["", "The keypoints (index: object, kind, position x y z in metres):"]
+        for i in range(K):
+            x, y, z = (float(v) for v in np.asarray(keypoints.xyz[i], dtype=np.float64))
+            obj = keypoints.object_names[i] if i < len(keypoints.object_names) else "?"
+            kind = keypoints.kinds[i] if i < len(keypoints.kinds) else "?"
+            parts.append(f"  {i}: {obj}, {kind}, ({x:+.3f}, {y:+.3f}, {z:+.3f})")
+    parts += [
+        "",
+        "## The task",
+        f'Instruction: "{instruction.strip()}"',
+        "",
+        "## What to write",
+        "A set of constraints that any motion accomplishing the task must satisfy. The same constraints are "
+        "used to choose the best of several generated videos of the task and to optimise the robot's "
+        "trajectory, so they must describe the task itself (where objects must end up, how they may move "
+        "on the way), not one particular video.",
+        "",
+        "Each constraint is a module-level Python function named",
+        "  `def stage{N}_subgoal_constraint{M}(end_effector, keypoints):`  or",
+        "  `def stage{N}_path_constraint{M}(end_effector, keypoints):`",
+        "where N is the stage and M numbers the constraints of that stage and kind, both from 1.",
+        "- `end_effector` is a numpy array of shape (3,): the gripper position in metres.",
+        "- `keypoints` is a numpy array of shape (K, 3): the current 3D position of every numbered keypoint; "
+        "`keypoints[i]` is keypoint i in the image.",
+        "- The first line of the body is a one-line docstring saying what the constraint checks (the user "
+        "reads it).",
+        "- It returns one float cost: <= 0 when the constraint is satisfied, > 0 when it is violated, growing "
+        "with the violation. Write costs as a distance in metres minus a tolerance, e.g. "
+        "`return np.linalg.norm(keypoints[3] - keypoints[7]) - 0.02`.",
+        "",
+        "Stages: split the task at the moments the gripper grasps or releases an object (for example 1: grasp "
+        "the mug, 2: carry it over the plate and let go). A task that is one motion of one grasped object "
+        "may use a single stage.",
+        "- A sub-goal constraint must hold at the end of its stage.",
+        "- A path constraint must hold at every moment of its stage (keep the mug upright while carrying it, "
+        "stay clear of an obstacle, keep holding the object).",
+        "- A grasp stage has a sub-goal constraint that brings the end effector to the grasp keypoint, "
+        "e.g. `return np.linalg.norm(end_effector - keypoints[4]) - 0.01`, and no path constraints.",
+        "",
+        "After the functions, define these at module level:",
+        "  num_stages = <number of stages>",
+        "  grasp_keypoints = [...]    # one entry per stage: the keypoint grasped in that stage, or -1",
+        "  release_keypoints = [...]  # one entry per stage: the keypoint released at its end, or -1",
+        "The keypoints of the grasped object move with the gripper; all others stay where they are unless "
+        "the grasped object pushes them. In a generated video there is no robot to see: the grasped "
+        "keypoint's position stands in for `end_effector`.",
+        "",
+        "## What the code may use",
+        "Plain Python and only these numpy names, always written `np.<name>`:",
+        _wrap(sorted(W.NUMPY_FUNCTIONS)),
+        f"  np.linalg.{{{', '.join(sorted(W.NUMPY_LINALG))}}} and the constants "
+        + ", ".join(f"np.{c}" for c in sorted(W.NUMPY_CONSTANTS)),
+        "Builtins: " + ", ".join(sorted(W.SAFE_BUILTINS)) + ".",
+        f"`{W.GRASP_HELPER}(i)` returns 0 when keypoint i is on the object in the gripper and 1 otherwise "
+        f"(a path constraint \"keep holding the mug\" is `return {W.GRASP_HELPER}(4)`).",
+        "Helper functions (module-level defs with other parameters) are allowed and may call each other.",
+        "Not allowed (the program is rejected): import, lambda, class, try/except, with, raise, yield, "
+        "global, del, f-strings, dict and set literals, nested defs, print, file or network access, and "
+        "names or attributes starting with an underscore.",
+        "",
+        "## Example of the format (made-up scene: a mug and a plate; the indices are not this scene's)",
+        "```python",
+        _EXAMPLE,
+        "```",
+        "",
+        "## Your answer",
+        "Think briefly about the stages and which keypoints each constraint needs, then give the whole "
+        "program in exactly one ```python code block.",
+    ]
+    return "\n".join(parts)
+
+
+def encode_png_data_url(rgb: np.ndarray) -> str:
+    """(H, W, 3) uint8 RGB -> "data:image/png;base64,..."."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"encode_png_data_url: expected an (H, W, 3) uint8 image, got {rgb.shape} {rgb.dtype}.")
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("encode_png_data_url: OpenCV could not encode the image as PNG")
+    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+# ------------------------------------------------------------------------------------------ answer
+
+_FENCE = re.compile(r"^[ \t]*```[ \t]*([A-Za-z0-9_+.-]*)[^\n]*\n(.*?)^[ \t]*```[ \t]*$", re.DOTALL | re.MULTILINE)
+_OPEN_FENCE = re.compile(r"^[ \t]*```[ \t]*(python3?|py)?[ \t]*\n(.*)\Z", re.DOTALL | re.MULTILINE | re.IGNORECASE)
+_PYTHON = {"python", "python3", "py"}
+
+
+def extract_program(text: str) -> tuple[str | None, list[str]]:
+    """The program in an answer: its ```python blocks joined (unlabelled blocks when none is labelled).
+
+    Prose around the blocks is ignored. An answer cut off inside a block (a token limit) gives the
+    code up to the cut, with a note.
+
+    Returns:
+        (source or None when the answer has no code block, notes about what was taken).
+    """
+    blocks = [(m.group(1).lower(), m.group(2)) for m in _FENCE.finditer(text)]
+    python = [b for lang, b in blocks if lang in _PYTHON]
+    plain = [b for lang, b in blocks if lang == ""]
+    notes: list[str] = []
+    chosen = python or plain
+    if chosen:
+        if len(chosen) > 1:
+            notes.append(f"the answer has {len(chosen)} code blocks; they were joined in order")
+        return "\n\n".join(b.rstrip() + "\n" for b in chosen), notes
+    last = None
+    for m in _OPEN_FENCE.finditer(text):
+        last = m
+    if last is not None and "```" not in last.group(2):
+        notes.append("the answer ends inside an unterminated code block (cut off?); the code up to the end was taken")
+        return last.group(2).rstrip() + "\n", notes
+    return None, notes
+
+
+# ------------------------------------------------------------------------------------------ client
+
+
+class OpenAIChatVLM:
+    """ConstraintWriter over an OpenAI-compatible chat completions API.
+
+    Args:
+        config: The server, model, key and limits.
+        sandbox: A `pipeline.constraints.Sandbox` for the evaluation check; a short-lived one is
+            started per answer when None.
+    """
+
+    def __init__(self, config: OpenAIChatConfig, *, sandbox: Any = None):
+        self.config = config
+        self._sandbox = sandbox
+
+    @property
+    def name(self) -> str:
+        """The backend name recorded in the session: "vlm:<model>"."""
+        return f"vlm:{self.config.model}"
+
+    def write(self, observation: Observation, keypoints: Keypoints, ctx: StageContext) -> VlmAnswer:
+        """Ask the VLM for a constraint program for `observation.instruction` over `keypoints`.
+
+        Raises:
+            VlmError: the server could not be reached, answered an HTTP error or something that is not
+                a chat completion, did not answer within `timeout_s`, or its answer has no code block.
+        """
+        ctx = ctx or StageContext()
+        if keypoints.count == 0:
+            raise ValueError("OpenAIChatVLM.write: no keypoints; propose keypoints on the observation first")
+        cfg = self.config
+        url = cfg.endpoint
+        prompt = build_prompt(observation.instruction, keypoints, camera_framed=_is_camera_framed(observation),
+                              include_positions=cfg.include_positions)
+        image_url = encode_png_data_url(keypoints.annotated_rgb)
+        body = {
+            "model": cfg.model,
+            "messages": [{"role": "user", "content": [
+                {"type": "text", "text": prompt},
+                {"type": "image_url", "image_url": {"url": image_url}},
+            ]}],
+            "temperature": cfg.temperature,
+            "max_tokens": cfg.max_tokens,
+            "stream": False,
+        }
+        ctx.check()
+        ctx.progress(0.05, f"asking {cfg.model} at {_base(cfg.base_url)}")
+        log.info("VLM request: POST %s model=%s image=%dx%d", url, cfg.model,
+                 keypoints.annotated_rgb.shape[1], keypoints.annotated_rgb.shape[0])
+        t0 = time.monotonic()
+        status, data = self._post(url, json.dumps(body).encode("utf-8"), prompt)
+        elapsed = time.monotonic() - t0
+        ctx.progress(0.8, f"{cfg.model} answered in {elapsed:.1f} s")
+        content, reply = self._content(url, data, prompt)
+        choice = reply["choices"][0]
+        source, notes = extract_program(content)
+        if source is None:
+            raise VlmError(f"the answer from {url} has no ```python code block (expected the constraint program "
+                           f"in one); {len(content)} characters of prose came back", url=url, raw_answer=content,
+                           status=status, prompt=prompt)
+        finish = choice.get("finish_reason") if isinstance(choice, dict) else None
+        if finish == "length":
+            notes.append(f"the answer was cut off at max_tokens = {cfg.max_tokens} (finish_reason = length)")
+        parse_errors, eval_errors = self._validate(source, keypoints)
+        ctx.progress(1.0, "program parsed" + (f" with {len(parse_errors)} problem(s)" if parse_errors else ""))
+        metadata = {
+            "prompt": prompt,
+            "raw_answer": content,
+            "model": cfg.model,
+            "served_model": reply.get("model"),
+            "base_url": _base(cfg.base_url),
+            "parse_errors": parse_errors,
+            "eval_errors": eval_errors,
+            "notes": notes,
+            "usage": reply.get("usage"),
+            "finish_reason": finish,
+            "response_id": reply.get("id"),
+            "elapsed_s": round(elapsed, 3),
+            "image_sha1": hashlib.sha1(image_url.encode("ascii")).hexdigest(),
+            "temperature": cfg.temperature,
+            "max_tokens": cfg.max_tokens,
+        }
+        return VlmAnswer(source=source, metadata=metadata)
+
+    # -------------------------------------------------------------------------------- internals
+
+    def _redact(self, text: str) -> str:
+        key = self.config.api_key
+        return text.replace(key, "***") if key and len(key) >= 4 else text
+
+    def _opener(self, url: str) -> urllib.request.OpenerDirector:
+        host = urllib.parse.urlsplit(url).hostname or ""
+        try:
+            loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            loopback = False
+        # A loopback server is never reached through an HTTP(S)_PROXY from the environment.
+        return urllib.request.build_opener(urllib.request.ProxyHandler({})) if loopback else urllib.request.build_opener()
+
+    def _post(self, url: str, body: bytes, prompt: str) -> tuple[int, bytes]:
+        cfg = self.config
+        headers = {"Content-Type": "application/json", "Accept": "application/json", "User-Agent": "emboalign-viz"}
+        if cfg.api_key:
+            headers["Authorization"] = f"Bearer {cfg.api_key}"
+        req = urllib.request.Request(url, data=body, headers=headers, method="POST")
+        deadline = time.monotonic() + cfg.timeout_s
+        timeout_msg = (f"no answer from {url} within timeout_s = {cfg.timeout_s:g} s (expected a chat completion; "
+                       f"raise timeout_s for a slow model)")
+        try:
+            with self._opener(url).open(req, timeout=cfg.timeout_s) as resp:
+                return resp.status, _read_body(resp, deadline, timeout_msg)
+        except urllib.error.HTTPError as e:
+            try:
+                detail = _read_body(e, deadline, timeout_msg).decode("utf-8", "replace")
+            except Exception:  # noqa: BLE001 - the status alone is still worth reporting
+                detail = ""
+            raise VlmError(self._redact(
+                f"{url} answered HTTP {e.code} {e.reason} (expected 200 with a chat completion)"
+                + (f": {_server_message(detail)}" if detail else "")),
+                url=url, raw_answer=self._redact(detail) or None, status=e.code, prompt=prompt) from None
+        except TimeoutError:
+            raise VlmError(timeout_msg, url=url, prompt=prompt) from None
+        except urllib.error.URLError as e:
+            if isinstance(e.reason, TimeoutError):
+                raise VlmError(timeout_msg, url=url, prompt=prompt) from None
+            raise VlmError(self._redact(f"could not reach {url}: {e.reason} (is the server running, and is "
+                                        f"base_url right?)"), url=url, prompt=prompt) from None
+        except (http.client.HTTPException, OSError) as e:
+            raise VlmError(self._redact(f"the connection to {url} failed: {type(e).__name__}: {e}"),
+                           url=url, prompt=prompt) from None
+
+    def _content(self, url: str, data: bytes, prompt: str) -> tuple[str, dict]:
+        text = data.decode("utf-8", "replace")
+        try:
+            reply = json.loads(text)
+        except ValueError:
+            raise VlmError(f"{url} answered with a body that is not JSON (expected a chat completions object): "
+                           f"{_snippet(text)}", url=url, raw_answer=text, status=200, prompt=prompt) from None
+        if not isinstance(reply, dict):
+            raise VlmError(f"{url} answered JSON that is not an object (expected a chat completions object): "
+                           f"{_snippet(text)}", url=url, raw_answer=text, status=200, prompt=prompt)
+        if "error" in reply and not reply.get("choices"):
+            raise VlmError(self._redact(f"{url} answered an error: {_server_message(text)}"), url=url,
+                           raw_answer=self._redact(text), status=200, prompt=prompt)
+        choices = reply.get("choices")
+        if not isinstance(choices, list) or not choices or not isinstance(choices[0], dict):
+            raise VlmError(f"{url} answered without 'choices' (expected choices[0].message.content): {_snippet(text)}",
+                           url=url, raw_answer=text, status=200, prompt=prompt)
+        message = choices[0].get("message")
+        content = message.get("content") if isinstance(message, dict) else None
+        if isinstance(content, list):  # some servers return content parts
+            content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
+        if not isinstance(content, str) or not content.strip():
+            refusal = message.get("refusal") if isinstance(message, dict) else None
+            raise VlmError(f"{url} answered an empty choices[0].message.content (expected the constraint program)"
+                           + (f"; refusal: {refusal}" if refusal else ""), url=url, raw_answer=text, status=200,
+                           prompt=prompt)
+        return content, reply
+
+    def _validate(self, source: str, keypoints: Keypoints) -> tuple[list[str], list[str]]:
+        """(problems parse_program finds, run-time errors of one sandbox evaluation)."""
+        prog = parse_program(source, origin="vlm", backend=self.name)
+        parse_errors = [prog.program_error] if prog.program_error else []
+        parse_errors += [f"{c.name}: {c.error}" for c in prog.constraints if c.error]
+        eval_errors: list[str] = []
+        runnable = [c for c in prog.constraints if not c.error]
+        if self.config.check_in_sandbox and runnable and prog.program_error is None:
+            report = check_program(source, np.asarray(keypoints.xyz, dtype=np.float64), sandbox=self._sandbox)
+            static = {c.name for c in prog.constraints if c.error}
+            eval_errors = [r.error for r in report.rows if r.error and r.name not in static]
+        return parse_errors, eval_errors
+
+
+def _read_body(resp: Any, deadline: float, timeout_msg: str) -> bytes:
+    """Read a response body to the end, giving up at `deadline` (each read also has the socket timeout)."""
+    chunks: list[bytes] = []
+    size = 0
+    read = getattr(resp, "read1", None) or resp.read
+    while True:
+        if time.monotonic() > deadline:
+            raise TimeoutError(timeout_msg)
+        chunk = read(65536)
+        if not chunk:
+            return b"".join(chunks)
+        size += len(chunk)
+        if size > MAX_RESPONSE_BYTES:
+            raise OSError(f"the response is larger than {MAX_RESPONSE_BYTES // (1024 * 1024)} MiB")
+        chunks.append(chunk)
+
+
+def _snippet(text: str, n: int = 200) -> str:
+    text = " ".join(text.split())
+    return repr(text[:n] + ("..." if len(text) > n else ""))
+
+
+def _server_message(text: str) -> str:
+    """The `error.message` of an OpenAI-style error body, else the start of the body."""
+    try:
+        err = json.loads(text).get("error")
+        if isinstance(err, dict) and err.get("message"):
+            return str(err["message"])
+        if isinstance(err, str):
+            return err
+    except (ValueError, AttributeError):
+        pass
+    return _snippet(text)

@@ -1,0 +1,126 @@
+"""The paper's component ablation ("Video vs. Constraints") on one trial, sharing its work.
+
+Every variant reuses the trial's rollouts, plausibility scores and lifting; only what differs is
+computed: constraints-only plans from the observation with the same solver and a heuristic initial
+trajectory; video-only executes the retargeted top-s_vis rollout as-is; +selection executes the
+retargeted accepted rollout as-is; +opt (the full method) executes the optimized trajectory.
+
+Also the per-rollout rows that measure the selection stage against the simulator's defect labels
+(evaluation-only data: read here, never by the pipeline's stages).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.core.context import StageContext
+from pipeline.graph.trial import Trial
+
+VARIANTS: tuple[str, ...] = ("constraints-only", "video-only", "+selection", "+opt")
+
+
+@dataclass(frozen=True)
+class VariantOutcome:
+    variant: str
+    success: bool
+    reason: str
+    trajectory_source: str  # "" when nothing was executed
+    details: dict
+
+
+def _failed(variant: str, reason: str) -> VariantOutcome:
+    return VariantOutcome(variant=variant, success=False, reason=reason, trajectory_source="", details={})
+
+
+def _executed(trial: Trial, variant: str, traj, grasp) -> VariantOutcome:
+    ex = trial.execute_trajectory(traj, grasp)
+    v = ex.verdict
+    return VariantOutcome(variant=variant, success=bool(v.success), reason=v.reason,
+                          trajectory_source=traj.source, details=dict(v.details))
+
+
+def run_variants(trial: Trial, ctx: StageContext | None = None) -> dict[str, VariantOutcome]:
+    """Run the four variants on a trial (runs the trial's own stages first if needed)."""
+    from pipeline.optimize.solver import heuristic_trajectory
+
+    ctx = ctx or StageContext()
+    trial.run_all(ctx.sub(0.0, 0.7))
+    out: dict[str, VariantOutcome] = {}
+    grasp = trial.outputs.get("grasp")
+    if grasp is None:
+        try:
+            grasp = trial.compute_grasp(ctx)[0]
+        except Exception as e:  # no grasp means no variant can execute
+            for v in VARIANTS:
+                out[v] = _failed(v, f"no grasp: {e}")
+            return out
+    # constraints-only: no video; the same solver from a heuristic start.
+    try:
+        xi_h = heuristic_trajectory(grasp, trial.config.n_frames)
+        opt = trial.optimize_from(xi_h, ctx.sub(0.7, 0.85))
+        out["constraints-only"] = _executed(trial, "constraints-only", opt.trajectory, grasp)
+    except Exception as e:
+        out["constraints-only"] = _failed("constraints-only", f"{type(e).__name__}: {e}")
+    # video-only: the most plausible rollout, no filtering, no optimization.
+    top = int(np.argmin(trial.outputs["plausibility"].plausibility.s_vis))
+    try:
+        out["video-only"] = _executed(trial, "video-only", trial.retarget_rollout(top, grasp), grasp)
+    except Exception as e:
+        out["video-only"] = _failed("video-only", f"{type(e).__name__}: {e}")
+    acc = trial.accepted_rollout()
+    if acc is None:
+        out["+selection"] = _failed("+selection", "no rollout accepted")
+        out["+opt"] = _failed("+opt", "no rollout accepted")
+        return out
+    out["+selection"] = _executed(trial, "+selection", trial.outputs["retarget"], grasp)
+    ex = trial.outputs.get("execute")
+    if ex is None:
+        out["+opt"] = _failed("+opt", f"execute {trial.state('execute')}: {trial.records['execute'].error}")
+    else:
+        out["+opt"] = VariantOutcome("+opt", bool(ex.verdict.success), ex.verdict.reason,
+                                     ex.trajectory_source, dict(ex.verdict.details))
+    return out
+
+
+@dataclass(frozen=True)
+class RolloutRow:
+    """One rollout's fate against its (evaluation-only) defect label."""
+
+    rollout: int
+    label: str  # "clean" or the defect type
+    s_vis: float
+    rank: int
+    cost: float | None
+    status: str
+    criterion: str  # "accepted" | "constraint:<name>" | "diagnostic" | "ranked-below" | "passes"
+
+
+def rollout_rows(trial: Trial, labels: tuple[str, ...]) -> list[RolloutRow]:
+    """Per-rollout rows for the defect statistics (needs the trial lifted with lift_all)."""
+    sel = trial.outputs["selection"]
+    rows = []
+    for d in sel.selection.decisions:
+        cost = sel.cost(d.rollout)
+        if d.status == "accepted":
+            crit = "accepted"
+        elif cost is not None and cost.total > sel.selection.eps:
+            worst = max(cost.per_constraint.items(), key=lambda kv: kv[1])[0] if cost.per_constraint else "?"
+            crit = f"constraint:{worst}"
+        elif "diagnostic" in d.reason:
+            crit = "diagnostic"
+        else:
+            crit = "ranked-below"
+        rows.append(RolloutRow(d.rollout, labels[d.rollout], float(d.s_vis), d.rank,
+                               None if cost is None else float(cost.total), d.status, crit))
+    return rows
+
+
+def roc_auc(scores_pos: list[float], scores_neg: list[float]) -> float | None:
+    """P(score of a positive > score of a negative), ties counted half (Mann-Whitney)."""
+    if not scores_pos or not scores_neg:
+        return None
+    pos = np.asarray(scores_pos)[:, None]
+    neg = np.asarray(scores_neg)[None, :]
+    return float(((pos > neg).sum() + 0.5 * (pos == neg).sum()) / (pos.size * neg.size))
