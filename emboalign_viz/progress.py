@@ -28,6 +28,7 @@ class TerminalProgress:
         self._prefix = ""
 
     def begin(self, stage: str, prefix: str = "") -> None:
+        """Start the progress line of `stage` (the prefix goes before every line)."""
         self.stage = stage
         self._prefix = prefix
         self._last = 0.0
@@ -50,6 +51,7 @@ class TerminalProgress:
         self.stream.flush()
 
     def end(self, line: str) -> None:
+        """End the stage's progress with a final line."""
         if self.quiet:
             return
         if self.tty:

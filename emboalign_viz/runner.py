@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import replace
@@ -13,12 +14,15 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.constraints import export_rekep, import_rekep, parse_program
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
-from pipeline.graph.trial import StageRecord, Trial
 from pipeline.core.types import STAGES
+from pipeline.graph.backends import apply_choice
+from pipeline.graph import StageRecord, Trial
 
 from emboalign_viz.progress import TerminalProgress
+from emboalign_viz.store import SessionStore
 
 
 def resolve_store(store: Path | None) -> Path:
@@ -56,8 +60,6 @@ def config_from_args(args) -> PipelineConfig:
 
 def load_program_file(path: Path) -> tuple[str, dict | None]:
     """A .py program, or a ReKep folder (stage files + metadata.json)."""
-    from pipeline.constraints import import_rekep
-
     path = Path(path)
     if path.is_dir():
         return import_rekep(path)
@@ -68,8 +70,7 @@ def load_program_file(path: Path) -> tuple[str, dict | None]:
 
 
 def export_program_rekep(program_path: Path, folder: Path) -> None:
-    from pipeline.constraints import export_rekep, parse_program
-
+    """Write the program at `program_path` (a .py file or a ReKep folder) as a ReKep folder."""
     source, meta = load_program_file(program_path)
     prog = parse_program(source, origin="import", backend="user", metadata=meta)
     export_rekep(prog, meta or {}, folder)
@@ -119,8 +120,6 @@ class SessionRecorder:
         meta = self.trial.vlm_metadata
         if not any(k in meta for k in ("prompt", "raw_answer")):
             return  # the embedded recorded program: nothing was asked
-        import json
-
         folder = f"vlm/v{version}"
         if meta.get("prompt") is not None:
             self.session.save_text(f"{folder}/prompt.txt", str(meta["prompt"]))
@@ -143,7 +142,7 @@ class SessionRecorder:
     def _log(self, stage: str, output: Any) -> None:
         if self.rec is None:
             return
-        from emboalign_viz import rerun_log as rl
+        from emboalign_viz import rerun_log as rl  # heavy: rerun loads only when a recording is written
 
         t = self.trial
         if stage == "observation":
@@ -260,7 +259,7 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 def open_recording(session):
     """One explicit Rerun stream per session, writing recording.rrd."""
-    from emboalign_viz import rerun_log
+    from emboalign_viz import rerun_log  # heavy: rerun loads only when a recording is written
 
     return rerun_log.open_recording(session.path / "recording.rrd", session.session_id)
 
@@ -288,8 +287,7 @@ def run_headless(
         trial_hook: called with the Trial after the run and before it closes (benchmarks use it).
         backends: a `pipeline.graph.backends.BackendChoice` (None: the embedded backends); stored in the session.
     """
-    from emboalign_viz.store.sessions import SessionStore
-    from pipeline.sim import make_world
+    from pipeline.sim import make_world  # heavy: pipeline.sim loads open3d
 
     config.validate()
     t0 = time.perf_counter()
@@ -302,8 +300,6 @@ def run_headless(
     progress = TerminalProgress(quiet=quiet_progress)
     trial = Trial(config, world=world)
     if backends is not None and not backends.is_embedded:
-        from pipeline.graph.backends import apply_choice
-
         apply_choice(trial, backends)
         session.set_backends(backends.to_dict())
     recorder = SessionRecorder(trial, session, rec, None if quiet_progress else progress)
@@ -324,7 +320,7 @@ def run_headless(
         if trial_hook is not None:
             trial_hook(trial, session)
         if rec is not None:
-            from emboalign_viz import rerun_log
+            from emboalign_viz import rerun_log  # heavy: rerun loads only when a recording is written
 
             rerun_log.close_recording(rec)
             session.set_recording()

@@ -21,7 +21,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+from pipeline.core.geometry import invert_pose, make_pose, rotvec_to_matrix, transform_points
 from pipeline.core.types import STAGES, ConstraintProgram, Trajectory
+from pipeline.selection.spatial import grasped_mask
 
 # Stages an edit re-runs, in order, if they had run before the edit (selection always, if it had).
 DOWNSTREAM = ("selection", "grasp", "retarget", "optimize", "execute")
@@ -262,8 +264,6 @@ def trajectory_inputs(T_world_ee: np.ndarray, keypoints_xyz: np.ndarray, grasped
     The grasped object's keypoints are fixed in the gripper frame at t = 0 (the grasp) and follow the
     gripper; every other keypoint stays where the observation put them.
     """
-    from pipeline.core.geometry import invert_pose, transform_points
-
     T = np.asarray(T_world_ee, dtype=np.float64)
     kp = np.asarray(keypoints_xyz, dtype=np.float64)
     g = np.asarray(grasped, dtype=bool)
@@ -277,8 +277,6 @@ def trajectory_inputs(T_world_ee: np.ndarray, keypoints_xyz: np.ndarray, grasped
 
 def iterate_poses(xi0: Trajectory, iterate: np.ndarray) -> np.ndarray:
     """(T,4,4) gripper poses of one optimizer iterate (T,6) = (p_t, r_t), r_t relative to xi0_t."""
-    from pipeline.core.geometry import make_pose, rotvec_to_matrix
-
     it = np.asarray(iterate, dtype=np.float64)
     R0 = np.asarray(xi0.T_world_ee)[:, :3, :3]
     return make_pose(rotvec_to_matrix(it[:, 3:]) @ R0, it[:, :3])
@@ -286,8 +284,6 @@ def iterate_poses(xi0: Trajectory, iterate: np.ndarray) -> np.ndarray:
 
 def trajectory_values(trial, T_world_ee: np.ndarray) -> tuple[np.ndarray, dict[str, str]]:
     """(T, C) raw values of every constraint of the current program along a trajectory, and errors."""
-    from pipeline.selection.spatial import grasped_mask
-
     prog = trial.program
     kp = trial.outputs.get("keypoints")
     if prog is None or kp is None:

@@ -16,7 +16,15 @@ from typing import Any, Callable
 
 import numpy as np
 
+from pipeline.execute import execution_from_dispatch
+from pipeline.robot import dispatch as dp
+from pipeline.robot.client import DobotClient
 from pipeline.robot.model import Nova2Model
+from pipeline.robot.codes import ROBOT_MODES, alarm_meaning
+from pipeline.robot.sim_loop import attach_tabletop
+from pipeline.robot.simulator import HOME_Q_RAD, SimController
+
+from emboalign_viz.app.restore import session_calibrated
 
 Listener = Callable[[str], None]
 SOURCES = {"simulated controller": "simulated-controller", "real robot": "real-robot"}
@@ -80,6 +88,7 @@ class RobotLink:
     # ---- listeners --------------------------------------------------------------------------
 
     def subscribe(self, fn: Listener) -> Callable[[], None]:
+        """Call `fn(kind)` on every change of the link; returns a function that unsubscribes it."""
         with self._lock:
             self._listeners.append(fn)
 
@@ -100,6 +109,7 @@ class RobotLink:
 
     @property
     def model(self) -> Nova2Model:
+        """The Nova 2 kinematic model (built on first use)."""
         if self._model is None:
             self._model = Nova2Model()
         return self._model
@@ -109,8 +119,6 @@ class RobotLink:
     def connect(self, client_id: int, host: str, dashboard_port: int = 29999, feedback_port: int = 30004,
                 kind: str | None = None, timeout_s: float = 2.0) -> tuple[bool, str]:
         """Connect for browser `client_id`, which then holds the robot. Refused while another holds it."""
-        from pipeline.robot.client import DobotClient
-
         with self._lock:
             if self.holder is not None and self.holder != client_id:
                 return False, "another browser holds the robot: it must disconnect first"
@@ -134,8 +142,6 @@ class RobotLink:
 
     def start_simulator(self, client_id: int) -> tuple[bool, str]:
         """Start a simulated controller on a free loopback address and connect to it."""
-        from pipeline.robot.simulator import SimController
-
         with self._lock:
             if self.holder is not None and self.holder != client_id:
                 return False, "another browser holds the robot: it must disconnect first"
@@ -182,6 +188,7 @@ class RobotLink:
             self.disconnect(client_id)
 
     def close(self) -> None:
+        """Let the robot go and stop the simulated controller, if any (the app is closing)."""
         if self.follower is not None:
             self.follower.detach()
             self.follower = None
@@ -214,17 +221,15 @@ class RobotLink:
 
     @property
     def dispatching(self) -> bool:
+        """Whether a dispatch thread is sending a trial now."""
         return self._thread is not None and self._thread.is_alive()
 
     def status(self) -> LinkStatus:
-        from pipeline.robot.protocol import ROBOT_MODES
-
+        """What every browser shows of the robot now (with the alarms' meaning in an error state)."""
         fb = self.feedback()
         errors = self.last_error
         if fb is not None and int(fb.robot_mode) == 9 and self.client is not None and not self.dispatching:
             try:
-                from pipeline.robot.protocol import alarm_meaning
-
                 alarms = self.client.alarms()
                 errors = "; ".join(f"{a}: {alarm_meaning(a)}" for a in alarms) or "error state (no alarm id)"
             except Exception as e:
@@ -243,8 +248,6 @@ class RobotLink:
 
     def prepare(self, q_current: np.ndarray | None = None):
         """Plan the trial from the robot's current joints (or the given ones) and run the pre-flight."""
-        from pipeline.robot import dispatch as dp
-
         st = self._state()
         if st is None:
             raise RuntimeError("no session is open")
@@ -253,13 +256,9 @@ class RobotLink:
                 raise RuntimeError(f"{stage} has not run: press Next step until Optimize is done")
         q = self.current_q() if q_current is None else np.asarray(q_current, dtype=np.float64)
         if q is None:
-            from pipeline.robot.simulator import HOME_Q_RAD
-
             q = HOME_Q_RAD.copy()  # not connected: plan from the home pose (dry run only)
         calibrated = None
         if st.session is not None:
-            from emboalign_viz.cli.dispatch import session_calibrated
-
             calibrated = session_calibrated(st.session, st.trial)
         prepared = dp.prepare(st.trial, self.model, q, self.config or dp.DispatchConfig(), calibrated=calibrated)
         with self._lock:
@@ -269,8 +268,6 @@ class RobotLink:
 
     def dispatch(self, client_id: int, token: str | None = None) -> tuple[bool, str]:
         """Send the prepared trial (on a thread). Needs: the holder, the token if required, a passing pre-flight."""
-        from pipeline.robot import dispatch as dp
-
         with self._lock:
             if self.client is None:
                 return False, "not connected to a controller"
@@ -303,8 +300,6 @@ class RobotLink:
         st = self._state()
         if self.sim is None or st is None or st.trial.world is None or st.output("grasp") is None:
             return
-        from pipeline.robot.sim_loop import attach_tabletop
-
         self.follower = attach_tabletop(self.sim, st.trial.world, st.output("grasp"), model=self.model)
 
     def _run(self, dispatcher, prepared, kind: str) -> None:
@@ -324,15 +319,13 @@ class RobotLink:
         self._notify("dispatch")
 
     def _store(self, record, kind: str) -> None:
-        from pipeline.robot import dispatch as dp
-
         st = self._state()
         if st is None:
             return
         host = self.host
 
         def job() -> None:
-            ex = dp.execution_from_dispatch(st.trial, record, SOURCES[kind], world=st.trial.world)
+            ex = execution_from_dispatch(st.trial, record, SOURCES[kind], world=st.trial.world)
             st.trial.record_execution(ex, backend=f"dobot:{host}", note=f"{record.outcome} ({kind})")
             if st.session is not None:
                 st.session.add_verdict(ex.verdict)

@@ -12,6 +12,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+import trimesh
 
 from pipeline.robot.model import LINK_CAPSULES
 from pipeline.core.types import Camera
@@ -24,8 +25,6 @@ GRIPPER_CENTRE_TCP = (0.0, 0.0, -0.08)
 
 
 def _capsule(p0: np.ndarray, p1: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
     axis = p1 - p0
     h = float(np.linalg.norm(axis))
     mesh = trimesh.creation.capsule(height=max(h, 1e-4), radius=r, count=[10, 10])

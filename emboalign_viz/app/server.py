@@ -16,14 +16,16 @@ from typing import Callable
 
 import viser
 
-from emboalign_viz.app.state import AppState
 from emboalign_viz.app.panels import ClientScene, RolloutsPanel, SharedScene, StageBar, TimeControls
 from emboalign_viz.app.panels.annotate import AnnotatePanel, open_in_app
 from emboalign_viz.app.panels.constraints import ConstraintsPanel
 from emboalign_viz.app.panels.dispatch import DispatchPanel, LiveRobot
 from emboalign_viz.app.panels.keypoints import KeypointsPanel
 from emboalign_viz.app.panels.optimizer import OptimizerPanel
+from emboalign_viz.app.panels.rollouts import rollout_rows
+from emboalign_viz.app.picker import SessionPicker
 from emboalign_viz.app.robot_link import RobotLink
+from emboalign_viz.app.state import AppState
 
 PLAYBACK_TICK_S = 1.0 / 30.0
 
@@ -112,6 +114,7 @@ class ClientView:
             self.constraints.edit_applied(self.state.edit_results[-1])
 
     def update_all(self) -> None:
+        """Redraw every panel of this browser from the store."""
         with self._lock:
             self.constraints.update()  # first: after an edit, the new costs are what the user waits for
             self.header.content = self.app.header_markdown()
@@ -138,8 +141,7 @@ class ClientView:
             self.scene.update()
 
     def step_rollout(self, d: int) -> None:
-        from emboalign_viz.app.panels.rollouts import rollout_rows
-
+        """Select the rollout `d` places on in the gallery's order (wrapping around)."""
         rows = rollout_rows(self.state)
         if not rows:
             return
@@ -181,6 +183,7 @@ class ClientView:
         return text
 
     def notify(self, message: str) -> None:
+        """A short notification in this browser (none for the server's own stand-in view)."""
         if self.client is not None:
             try:
                 self.client.add_notification("EmboAlign", message, auto_close_seconds=4.0)
@@ -188,6 +191,7 @@ class ClientView:
                 pass
 
     def remove(self) -> None:
+        """Stop listening to the store and take every panel of this view off the page."""
         self._unsubscribe()
         for p in (self.time, self.stages, self.rollouts, self.keypoints, self.annotate, self.constraints,
                   self.optimizer, self.robot, self.scene):
@@ -227,8 +231,6 @@ class App:
         self.picker = None
         server.gui.configure_theme(control_width="large")
         if picker is not None:
-            from emboalign_viz.cli.app import SessionPicker
-
             self.picker = SessionPicker(server, picker, self)
         if state is not None:
             self._attach(state)
@@ -261,6 +263,7 @@ class App:
             old.close()
 
     def header_markdown(self) -> str:
+        """The open session's id, task, parameters and instruction, as shown above the panels."""
         st = self.state
         if st is None:
             return ""

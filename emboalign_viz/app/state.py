@@ -11,14 +11,20 @@ Shared between browsers: the session data (trial outputs, stage records). Per br
 from __future__ import annotations
 
 import queue
+import shlex
 import threading
 import time
 from dataclasses import dataclass, replace
 from typing import Any, Callable
 
+import numpy as np
+
 from pipeline.core.context import StageContext
-from pipeline.graph.trial import StageRecord, Trial
 from pipeline.core.types import STAGE_TITLES, STAGES
+from pipeline.graph import StageRecord, Trial
+
+from emboalign_viz.app.program_edits import apply_edit
+from emboalign_viz.runner import SessionRecorder
 
 # What a listener is told changed: "stages" (records, running stage, progress), "outputs" (a stage
 # produced a new output: panels that show data redraw) or "closed".
@@ -60,7 +66,7 @@ class AppState:
 
     Args:
         trial: the stage graph of the open session.
-        session: the `emboalign_viz.store.sessions.Session` its outputs are stored in (None: not stored).
+        session: the `emboalign_viz.store.Session` its outputs are stored in (None: not stored).
         recording: where Rerun logging of newly run stages goes: "primary" (the session's
             recording.rrd, created or overwritten), "extra" (a new recording-app-*.rrd beside an
             existing recording.rrd, merged with it in the viewer by recording id) or None.
@@ -87,8 +93,6 @@ class AppState:
         self.edit_results: list = []  # program_edits.EditResult of every applied edit, oldest first
         self._recorder = None
         if session is not None:
-            from emboalign_viz.runner import SessionRecorder
-
             self._recorder = SessionRecorder(trial, session, None)
             trial.on_record = self._on_record
         self._worker = threading.Thread(target=self._work, name="emboalign-stage-worker", daemon=True)
@@ -128,10 +132,12 @@ class AppState:
             return cs
 
     def drop_client(self, client_id: int) -> None:
+        """Forget the state of a browser that left."""
         with self._lock:
             self._clients.pop(client_id, None)
 
     def clients(self) -> list[ClientState]:
+        """The state of every browser seen so far."""
         with self._lock:
             return list(self._clients.values())
 
@@ -139,11 +145,13 @@ class AppState:
 
     @property
     def busy(self) -> bool:
+        """Whether a job runs or waits."""
         with self._lock:
             return self._busy
 
     @property
     def running_stage(self) -> str | None:
+        """The stage the worker runs now, or None."""
         with self._lock:
             return self._running
 
@@ -173,6 +181,7 @@ class AppState:
         return None
 
     def n_frames(self) -> int:
+        """Frames per rollout: of the stored rollouts once they exist, else the configured T."""
         rs = self.output("rollouts")
         if rs is not None and rs.count:
             return int(rs.rollouts[0].frames.shape[0])
@@ -185,13 +194,12 @@ class AppState:
             return int(sel.selection.accepted)
         scores = self.output("plausibility")
         if scores is not None and len(scores.plausibility.s_vis):
-            import numpy as np
-
             return int(np.argmin(scores.plausibility.s_vis))
         rs = self.output("rollouts")
         return 0 if rs is not None and rs.count else None
 
     def selected_rollout(self, client_id: int) -> int | None:
+        """The rollout this browser selected if it exists, else `default_rollout`."""
         cs = self.client(client_id)
         rs = self.output("rollouts")
         if cs.rollout is not None and rs is not None and 0 <= cs.rollout < rs.count:
@@ -209,7 +217,7 @@ class AppState:
         files += [str(self.session.path / f) for f in self._recording_files if f != "recording.rrd"]
         if not files:
             return None
-        return "rerun " + " ".join(_shell_quote(f) for f in files)
+        return "rerun " + " ".join(shlex.quote(f) for f in files)
 
     # ------------------------------------------------------------------ jobs
 
@@ -326,8 +334,6 @@ class AppState:
         return True, "queued the edit"
 
     def _run_program_edit(self, edit) -> None:
-        from emboalign_viz.app.program_edits import apply_edit
-
         with self._lock:
             self._cancel = threading.Event()
         self.last_costs_push = None
@@ -386,7 +392,7 @@ class AppState:
     def _ensure_recording(self) -> None:
         if self._rec is not None or self.session is None or self._recording_mode is None:
             return
-        from emboalign_viz import rerun_log
+        from emboalign_viz import rerun_log  # heavy: rerun loads only once a stage runs with a recording
 
         if self._recording_mode == "primary":
             name = "recording.rrd"
@@ -407,7 +413,7 @@ class AppState:
         self._jobs.put(None)
         self._worker.join(timeout=30)
         if self._rec is not None:
-            from emboalign_viz import rerun_log
+            from emboalign_viz import rerun_log  # heavy: rerun, loaded only when a recording was opened
 
             rerun_log.close_recording(self._rec)
             if self._recording_mode == "primary" and self.session is not None:
@@ -415,129 +421,3 @@ class AppState:
             self._rec = None
         self.trial.close()
         self._notify("closed")
-
-
-def _shell_quote(s: str) -> str:
-    import shlex
-
-    return shlex.quote(s)
-
-
-# ----------------------------------------------------------------------------------------------
-# Reopening a stored session
-# ----------------------------------------------------------------------------------------------
-
-
-def trial_from_session(session, *, sandbox: Any = None) -> Trial:
-    """Rebuild a Trial from a stored session: the latest done output of every stage, as "done".
-
-    A stage whose newest record failed shows as failed (with its error); a stage that never ran, or
-    whose upstream is not done, shows as not run. Records are synthesised with the fingerprints the
-    rebuilt trial computes, so the loaded stages are up to date and "Next step" continues after them.
-    On the embedded tabletop the world spec and the simulator's private data come from eval_only/.
-    """
-    from emboalign_viz.store.schema import SessionError
-
-    config = session.config
-    world = None
-    if "world" in session.manifest.get("eval_only", []):
-        from pipeline.sim import WorldSpec
-
-        world = WorldSpec.from_dict(session.load_eval_only("world"))
-    observation = None
-    if world is None and session.latest_record("observation", "done") is not None:
-        observation = session.load_output("observation")
-    trial = Trial(config, world=world, observation=observation, sandbox=sandbox)
-    if session.backends:  # the backends the session was run with (loaded when a stage needs them)
-        from pipeline.graph.backends import BackendChoice, apply_choice
-
-        try:
-            apply_choice(trial, BackendChoice.from_dict(session.backends))
-        except ValueError as e:
-            raise SessionError(f"{session.path / 'manifest.json'}: backends: {e}")
-    if world is None:  # an imported scene: its rollout videos / depth files backends (import/rollouts.json)
-        from emboalign_viz.cli.imports import restore_import_backends
-
-        restore_import_backends(session, trial)
-    if world is not None and "sim_private" in session.manifest.get("eval_only", []):
-        try:
-            from pipeline.sim import SimPrivate  # type: ignore[attr-defined]
-
-            trial.sim_private = SimPrivate.from_dict(session.load_eval_only("sim_private"))
-        except ImportError:
-            trial.sim_private = None
-
-    stale = stale_in_session(session)
-    done_so_far = True
-    for stage in STAGES:
-        latest = session.latest_record(stage)
-        done = session.latest_record(stage, "done")
-        if latest is None or not done_so_far:
-            done_so_far = False
-            continue
-        if latest.state == "failed" and (done is None or latest.version > done.version):
-            trial.records[stage] = StageRecord(
-                stage=stage, state="failed", backend=latest.backend, params=dict(latest.params),
-                fingerprint=trial.fingerprint(stage), duration_s=latest.duration_s, version=latest.version,
-                error=latest.error, note=latest.note)
-            done_so_far = False
-            continue
-        if done is None:
-            done_so_far = False
-            continue
-        try:
-            output = session.load_output(stage, done.version)
-        except SessionError as e:
-            trial.records[stage] = StageRecord(
-                stage=stage, state="failed", backend=done.backend, params=dict(done.params),
-                fingerprint=trial.fingerprint(stage), duration_s=0.0, version=done.version,
-                error=f"stored output unreadable: {e}")
-            done_so_far = False
-            continue
-        programs = None
-        if stage == "constraints":
-            programs = [output if r.version == done.version else session.load_output(stage, r.version)
-                        for r in session.records("constraints") if r.state == "done"]
-        rec = trial.restore(stage, output, backend=done.backend, version=done.version, duration_s=done.duration_s,
-                            note=(done.note + "; " if done.note else "") + "loaded from the session", programs=programs)
-        if stage in stale:
-            # Keep the output (it is what was computed) but show it as stale: its inputs changed after it ran.
-            trial.records[stage] = replace(rec, fingerprint="stale:" + (done.inputs or ""),
-                                           note=rec.note + "; " + stale[stage])
-    return trial
-
-
-def stale_in_session(session) -> dict[str, str]:
-    """Stages whose newest done output was computed from upstream outputs that have since changed.
-
-    Uses only what the session stored: each record keeps the fingerprint of its inputs, which hashes
-    the stage's parameters and the fingerprints of its upstream stages at the time it ran. A stage is
-    stale when that hash, recomputed over its upstream stages' newest done records, differs, or when an
-    upstream stage is stale. Returns {stage: why}. Records without a stored fingerprint are not judged.
-    """
-    from pipeline.graph.trial import UPSTREAM, _fingerprint
-
-    done = {s: session.latest_record(s, "done") for s in STAGES}
-    out: dict[str, str] = {}
-    for stage in STAGES:
-        rec = done[stage]
-        if rec is None or not rec.inputs:
-            continue
-        ups = UPSTREAM[stage]
-        bad_up = [u for u in ups if u in out]
-        if bad_up:
-            out[stage] = f"stale: upstream {bad_up[0]} is stale"
-            continue
-        if any(done[u] is None or not done[u].inputs for u in ups):
-            continue
-        payload: dict = {u: done[u].inputs for u in ups}
-        if stage == "constraints":  # its fingerprint also hashes the program's own version
-            try:
-                payload["program_version"] = session.load_output("constraints", rec.version).version
-            except Exception:
-                continue
-        expected = _fingerprint({"stage": stage, "params": dict(rec.params), "up": payload})
-        if expected != rec.inputs:
-            changed = [u for u in ups if done[u].started > rec.started] or list(ups)
-            out[stage] = (f"stale: {changed[0]} changed (version {done[changed[0]].version}) after this ran")
-    return out

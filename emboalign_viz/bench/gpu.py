@@ -29,10 +29,14 @@ import os
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
+
+from pipeline.core.context import Cancelled, StageContext
+from pipeline.core.model_io import WeightsMissing
+from pipeline.core.types import Rollout, RolloutSet
 
 PREFIX = "[gpu-check]"
 REAL = "real weights"
@@ -56,6 +60,8 @@ class Scene:
 
 @dataclass(frozen=True)
 class CheckResult:
+    """One backend's outcome: its status, which weights it ran with, its throughput."""
+
     backend: str
     status: str  # "ok" | "skip" | "fail"
     weights: str  # REAL | RANDOM | REDUCED | TINY | ""
@@ -64,6 +70,7 @@ class CheckResult:
     seconds: float
 
     def line(self) -> str:
+        """The result as one printed line."""
         parts = [f"{PREFIX} {self.backend:<18} {self.status.upper():<4}"]
         if self.throughput:
             parts.append(self.throughput)
@@ -79,8 +86,6 @@ class _Budget:
     """A StageContext whose cancel event fires at the deadline, so a backend stops between batches."""
 
     def __init__(self, seconds: float) -> None:
-        from pipeline.core.context import StageContext
-
         self.t0 = time.monotonic()
         self.seconds = seconds
         self.ctx = StageContext()
@@ -124,8 +129,7 @@ def _optional(module: str) -> Any | None:
 
 def build_scene(n: int = 16, t: int = 48, width: int = 320, height: int = 240) -> Scene:
     """The 'stack' task's observation and n rollouts of t frames, rendered offline."""
-    from pipeline.sim import generate_rollouts, make_world, observe, rendered_depth
-    from pipeline.core.types import Rollout, RolloutSet
+    from pipeline.sim import generate_rollouts, make_world, observe, rendered_depth  # heavy: loads open3d
 
     world = make_world("stack", 0, width, height)
     obs = observe(world)
@@ -150,6 +154,7 @@ def build_scene(n: int = 16, t: int = 48, width: int = 320, height: int = 240) -
 
 
 def check_vjepa2(scene: Scene, device: str, budget: _Budget, smoke: bool, checkpoint: str | None) -> CheckResult:
+    """V-JEPA-2 plausibility: rollouts scored per second."""
     vj = _optional("pipeline.plausibility.vjepa2")
     if vj is None:
         return CheckResult("vjepa2", "skip", "", "", "pipeline.plausibility.vjepa2 is not importable", 0.0)
@@ -192,6 +197,7 @@ def check_vjepa2(scene: Scene, device: str, budget: _Budget, smoke: bool, checkp
 
 
 def check_cotracker(scene: Scene, device: str, budget: _Budget, smoke: bool, repo: str | None) -> CheckResult:
+    """CoTracker3: frames tracked per second (skipped without a co-tracker checkout)."""
     ct = _optional("pipeline.tracking.cotracker3")
     if ct is None:
         return CheckResult("cotracker3", "skip", "", "", "pipeline.tracking.cotracker3 is not importable", 0.0)
@@ -200,8 +206,6 @@ def check_cotracker(scene: Scene, device: str, budget: _Budget, smoke: bool, rep
         ct.resolve_repo(cfg)
     except ct.CoTrackerUnavailable:
         return CheckResult("cotracker3", "skip", "", "", f"no co-tracker checkout (set {ct.ENV_REPO}); {ct.LICENCE}", 0.0)
-    from dataclasses import replace
-
     try:
         ct.resolve_checkpoint(cfg, ct.resolve_repo(cfg))
         weights = REAL
@@ -230,13 +234,12 @@ def check_cotracker(scene: Scene, device: str, budget: _Budget, smoke: bool, rep
 
 
 def check_depth(scene: Scene, device: str, budget: _Budget, smoke: bool, checkpoint: str | None) -> CheckResult:
+    """Depth Anything V2: frames per second end to end and model only (and its error with real weights)."""
     da = _optional("pipeline.depth.depth_anything")
     if da is None:
         return CheckResult("depth-anything-v2", "skip", "", "", "pipeline.depth.depth_anything is not importable", 0.0)
     import torch
     import transformers
-
-    from pipeline.core.model_io import WeightsMissing
 
     dtype = "float32" if device == "cpu" else "float16"
     cfg = da.DepthAnythingConfig(device=device, dtype=dtype, batch_size=4 if smoke else 16,
@@ -289,17 +292,14 @@ def check_depth(scene: Scene, device: str, budget: _Budget, smoke: bool, checkpo
 
 
 def check_wan(scene: Scene, device: str, budget: _Budget, smoke: bool, model_id: str | None) -> CheckResult:
+    """Wan image-to-video: seconds per generated video."""
     vg = _optional("pipeline.rollouts.wan")
     if vg is None or _optional("diffusers") is None:
         return CheckResult("wan-i2v", "skip", "", "", "pipeline.rollouts.wan or diffusers is not importable", 0.0)
-    from pipeline.core.model_io import WeightsMissing
-
     steps = 2 if smoke else 4
     cfg = vg.WanI2VConfig(device=device, dtype="float32" if device == "cpu" else "bfloat16", steps=steps,
                           max_area=32 * 32 if smoke else 480 * 832, max_sequence_length=16 if smoke else 512,
                           num_frames=5 if smoke else 33, **({"model_id": model_id} if model_id else {}))
-    from dataclasses import replace
-
     weights = REAL
     gen = vg.WanI2VGenerator(cfg)
     if smoke:
@@ -326,7 +326,7 @@ def _random_wan(device: str, tiny: bool) -> Any:
     import diffusers
     import torch
     import transformers
-    from tokenizers import Tokenizer, models, pre_tokenizers
+    from tokenizers import Tokenizer, models, pre_tokenizers  # optional: installed with transformers
 
     chars = "abcdefghijklmnopqrstuvwxyz0123456789 ,.'"
     vocab = {"<pad>": 0, "</s>": 1, "<unk>": 2, **{c: i + 3 for i, c in enumerate(chars)}}
@@ -420,8 +420,6 @@ def run_checks(
             try:
                 r = CHECKS[name](scene, device, budget, cpu_smoke, weights.get(name))
             except Exception as e:  # one backend failing must not hide the others' numbers
-                from pipeline.core.context import Cancelled
-
                 status = "skip" if isinstance(e, Cancelled) else "fail"
                 why = f"stopped at its {budget.seconds:.0f} s budget" if status == "skip" else f"{type(e).__name__}: {e}"
                 r = CheckResult(name, status, "", "", why.splitlines()[0][:300], time.monotonic() - t1)
@@ -437,6 +435,7 @@ def run_checks(
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The options of `emboalign-viz gpu-check`."""
     p = argparse.ArgumentParser(prog="emboalign-viz gpu-check", description=__doc__.split("\n\n")[0])
     p.add_argument("--cpu-smoke", action="store_true", help="run tiny random models on CPU (code paths only)")
     p.add_argument("--only", nargs="+", choices=list(CHECKS), default=list(CHECKS), help="backends to check")

@@ -12,11 +12,12 @@ from typing import Any, Callable
 import numpy as np
 from scipy.optimize import minimize
 
+from pipeline.constraints import parse_program
 from pipeline.core.config import OptimizeConfig
 from pipeline.core.geometry import make_pose, rotvec_to_matrix
-from pipeline.optimize.solver import METHOD, BatchEvaluator, _Problem, optimize
 from pipeline.core.types import Trajectory
-
+from pipeline.optimize import ConstraintEvaluator, optimize
+from pipeline.optimize.problem import Problem
 
 
 class CountingEvaluator:
@@ -25,7 +26,7 @@ class CountingEvaluator:
     `latency_s` mimics the sandbox worker's IPC round trip (0 by default).
     """
 
-    def __init__(self, evaluator: BatchEvaluator, latency_s: float = 0.0) -> None:
+    def __init__(self, evaluator: ConstraintEvaluator, latency_s: float = 0.0) -> None:
         self.evaluator = evaluator
         self.latency_s = float(latency_s)
         self.calls = 0
@@ -166,7 +167,7 @@ def baseline_slsqp(
     xi0: Trajectory,
     keypoints_xyz: np.ndarray,
     grasped: np.ndarray,
-    evaluator: BatchEvaluator,
+    evaluator: ConstraintEvaluator,
     mask: np.ndarray,
     config: OptimizeConfig,
 ):
@@ -175,7 +176,7 @@ def baseline_slsqp(
     Same variables (t >= 1, frame 0 is the grasp), bounds, start and ftol as `optimize`.
     Returns (scipy OptimizeResult, objective at the result).
     """
-    prob = _Problem(xi0, np.asarray(keypoints_xyz, float), np.asarray(grasped, bool), evaluator, mask, config)
+    prob = Problem(xi0, np.asarray(keypoints_xyz, float), np.asarray(grasped, bool), evaluator, mask, config)
     Z0 = prob.z0.copy()
 
     def full(x: np.ndarray) -> np.ndarray:
@@ -197,7 +198,7 @@ def baseline_slsqp(
 def bench_optimize(
     T: int = 48,
     repeats: int = 1,
-    evaluator_factory: Callable[[Any, np.ndarray], BatchEvaluator] | None = None,
+    evaluator_factory: Callable[[Any, np.ndarray], ConstraintEvaluator] | None = None,
     latency_s: float = 0.0,
     config: OptimizeConfig | None = None,
 ) -> dict:
@@ -219,16 +220,14 @@ def bench_optimize(
     config = config or OptimizeConfig()
     problem = bench_problem(T)
     if evaluator_factory is None:
-        def factory() -> BatchEvaluator:
+        def factory() -> ConstraintEvaluator:
             return bench_evaluator
     else:
-        from pipeline.constraints import parse_program
-
         program = parse_program(BENCH_PROGRAM, origin="edit", backend="bench")
         if tuple(program.names) != BENCH_NAMES:
             raise ValueError(f"BENCH_PROGRAM parsed to constraints {program.names}; expected {BENCH_NAMES}")
 
-        def factory() -> BatchEvaluator:
+        def factory() -> ConstraintEvaluator:
             return evaluator_factory(program, problem["grasped"])
 
     args = (problem["xi0"], problem["keypoints"], problem["grasped"])
@@ -255,7 +254,7 @@ def bench_optimize(
         "baseline_obj": float(base_obj),
         "start_obj": float(trace.objective[0]),
         "ours": {
-            "method": METHOD,
+            "method": trace.params["method"],
             "tol": float(config.ftol),
             "nit": trace.nit,
             "nfev": trace.nfev,

@@ -9,7 +9,8 @@ import numpy as np
 
 from pipeline.constraints.cost import scope_mask, spatial_costs
 from pipeline.constraints.parse import parse_program
-from pipeline.constraints.sandbox.host import Sandbox, SandboxConfig
+from pipeline.constraints.sandbox.host import Sandbox
+from pipeline.constraints.sandbox.records import SandboxConfig
 
 # A ReKep-style program written as scalar code: norms without axis, np.dot, np.cross, np.mean over a
 # slice, Python max/abs, `if` statements (one with an early return) and the grasp helper.

@@ -13,9 +13,12 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from pipeline.graph.ablation import VARIANTS, roc_auc, rollout_rows, run_variants
+from pipeline.constraints import Sandbox
 from pipeline.core.config import TASKS, PipelineConfig
+from pipeline.graph.ablation import VARIANTS, roc_auc, rollout_rows, run_variants
 
+from emboalign_viz.bench.optimize import bench_optimize
+from emboalign_viz.bench.rescore import bench_rescore
 from emboalign_viz.runner import run_headless
 
 SHORT = {"stack": "Stack", "press": "Press", "hammer": "Ham.", "place-securely": "Place",
@@ -112,6 +115,7 @@ def defect_statistics(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def format_bench_tasks(result: dict[str, Any]) -> str:
+    """The ablation table and the selection statistics of `bench_tasks`, as printed."""
     tasks = result["tasks"]
     k = result["trials"]
     head = f"{'Variant':<18}" + "".join(f"{SHORT.get(t, t):>8}" for t in tasks) + f"{'Avg.':>9}"
@@ -143,14 +147,10 @@ def format_bench_tasks(result: dict[str, Any]) -> str:
 
 def bench_optimize_cli(T: int = 48) -> dict[str, Any]:
     """Eq. 6 through the real constraint sandbox, ours against SciPy SLSQP with finite differences."""
-    from pipeline.constraints import Sandbox
-    from emboalign_viz.bench.optimize import bench_optimize
-
     with Sandbox() as sb:
         return bench_optimize(T=T, evaluator_factory=lambda program, grasped: sb.evaluator(program, grasped))
 
 
 def bench_rescore_cli(n: int = 32, t: int = 48) -> dict[str, Any]:
-    from emboalign_viz.bench.rescore import bench_rescore
-
+    """Re-scoring n lifted rollouts of t frames after a constraint edit (`bench.rescore`)."""
     return bench_rescore(n=n, t=t)

@@ -14,14 +14,22 @@ queued) is reported next to the browser time.
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import json
+import os
 import re
+import shutil
 import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any, TextIO
+
+from pipeline.core.config import PipelineConfig
+
+from emboalign_viz.app.opening import demo_state
 
 TARGET_APPLY_MS = 150.0
 TARGET_FPS = 20.0
@@ -115,8 +123,6 @@ async () => {
 
 
 def _chromium() -> str:
-    import shutil
-
     for c in ("/usr/bin/chromium", "/usr/bin/chromium-browser"):
         if Path(c).exists():
             return c
@@ -149,14 +155,10 @@ def bench_viewer(n_rollouts: int = 16, n_frames: int = 48, *, repeats: int = 5, 
         store: where the bench session goes (a temporary folder by default).
         out: where the lines go: stdout by default (None); False prints nothing.
     """
-
-    import viser
+    import viser  # heavy: viser, playwright and the app load only when the benchmark runs
     from playwright.sync_api import sync_playwright
 
-    from pipeline.core.config import PipelineConfig
-
-    from emboalign_viz.app.server import serve
-    from emboalign_viz.cli.app import demo_state
+    from emboalign_viz.app.server import serve  # heavy: loads viser
 
     out = sys.stdout if out is None else out
     tmp = None
@@ -204,8 +206,6 @@ def bench_viewer(n_rollouts: int = 16, n_frames: int = 48, *, repeats: int = 5, 
         server.stop()
         if tmp is not None:
             tmp.cleanup()
-    import os
-
     result["load_average"] = os.getloadavg()[0]
     result["cpus"] = os.cpu_count()
     result["apply_target_ms"] = TARGET_APPLY_MS
@@ -293,16 +293,12 @@ def format_result(r: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m emboalign_viz.bench.viewer [--json] [--n N] [--frames T]` (the CLI wires the same)."""
-    import argparse
-
     p = argparse.ArgumentParser(prog="emboalign-viz bench viewer")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--n", type=int, default=16)
     p.add_argument("--frames", type=int, default=48)
     args = p.parse_args(argv)
     if args.json:  # one JSON object on stdout: viser's banner and the rest go to stderr
-        import contextlib
-
         with contextlib.redirect_stdout(sys.stderr):
             r = bench_viewer(args.n, args.frames, out=False)
         print(json.dumps(r))

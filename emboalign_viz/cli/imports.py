@@ -4,13 +4,17 @@
 before anything is written, then creates a session and runs the stages the files answer through the
 usual `SessionRecorder`: observation, keypoints (when masks are given), the imported constraint
 program, rollouts (when a folder of videos is given). How the videos were resampled, and where the
-rollout videos and depth files live, is stored as ``import/rollouts.json``; `restore_import_backends`
-reads it back so that a reopened session (`app_state.trial_from_session`) can run the later stages.
+rollout videos and depth files live, is stored as ``import/rollouts.json``;
+`emboalign_viz.app.restore.restore_import_backends` reads it back so that a reopened session
+(`trial_from_session`) can run the later stages.
 """
 
 from __future__ import annotations
 
+import json
+import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -18,10 +22,33 @@ import numpy as np
 
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
+from pipeline.depth.files import FileDepth
+from pipeline.graph.backends import apply_choice
+from pipeline.graph.trial import Trial
 from pipeline.observation.files import SceneImportError, depth_points, load_scene
+from pipeline.rollouts.folder import FolderVideos
+
+from emboalign_viz.app.restore import ROLLOUTS_JSON
+from emboalign_viz.cli.common import backend_choice_from_args, print_json
+from emboalign_viz.progress import TerminalProgress
+from emboalign_viz.runner import SessionRecorder, load_program_file, resolve_store
+from emboalign_viz.store import SessionStore
 
 SCENE_JSON = "import/scene.json"
-ROLLOUTS_JSON = "import/rollouts.json"
+
+
+def cmd_import(args) -> int:
+    """Import the scene the flags name, print the summary (exit 1 if a stage the files answer failed)."""
+    result = import_scene(rgb=args.rgb, depth=args.depth, intrinsics=args.intrinsics, instruction=args.instruction,
+                          depth_format=args.depth_format, size=args.size, extrinsics=args.extrinsics,
+                          rollouts=args.rollouts, rollout_depth=args.rollout_depth, masks=args.masks,
+                          constraints=args.constraints, store=args.store, frames=args.frames, seed=args.seed,
+                          quiet_progress=False, sam_prompts=args.sam, sam_checkpoint=args.sam_checkpoint,
+                          backends=backend_choice_from_args(args))
+    sys.stdout.write(format_import(result) + "\n")
+    if args.json:
+        print_json(result)
+    return 1 if result["errors"] else 0
 
 
 def import_scene(
@@ -66,13 +93,6 @@ def import_scene(
     Raises:
         SceneImportError (a ValueError) naming the file, the field and the fix, before any session exists.
     """
-    from emboalign_viz.progress import TerminalProgress
-    from emboalign_viz.runner import SessionRecorder, load_program_file, resolve_store
-    from emboalign_viz.store.sessions import SessionStore
-    from pipeline.depth.files import FileDepth
-    from pipeline.graph.trial import Trial
-    from pipeline.rollouts.folder import FolderVideos
-
     t0 = time.perf_counter()
     scene = load_scene(rgb, depth, intrinsics, instruction, depth_format=depth_format, size=size,
                        extrinsics=extrinsics, masks=masks)
@@ -133,12 +153,8 @@ def import_scene(
     if depth_backend is not None:
         trial.backends.depth = depth_backend
     if backends is not None and not backends.is_embedded:
-        from dataclasses import replace as _replace
-
-        from pipeline.graph.backends import apply_choice
-
-        apply_choice(trial, _replace(backends, **({"video": "embedded"} if videos is not None else {}),
-                                     **({"depth": "embedded"} if depth_backend is not None else {})))
+        apply_choice(trial, replace(backends, **({"video": "embedded"} if videos is not None else {}),
+                                    **({"depth": "embedded"} if depth_backend is not None else {})))
         if videos is not None:
             trial.backends.video = videos
         if depth_backend is not None:
@@ -200,20 +216,6 @@ def _depth_order(folder: Path, stems: list[str] | None) -> list[str] | None:
     return list(stems) if all(s in names for s in stems) else None
 
 
-def restore_import_backends(session, trial) -> bool:
-    """Re-create an imported session's video and depth backends on a rebuilt trial; False if none."""
-    if not (session.path / ROLLOUTS_JSON).is_file():
-        return False
-    from pipeline.depth.files import FileDepth
-    from pipeline.rollouts.folder import FolderVideos
-
-    data = session.load_json(ROLLOUTS_JSON)
-    trial.backends.video = FolderVideos(data["folder"])
-    if data.get("depth_folder"):
-        trial.backends.depth = FileDepth(data["depth_folder"], order=data.get("depth_order"))
-    return True
-
-
 def format_import(result: dict[str, Any]) -> str:
     """The human-readable end of `emboalign-viz import`."""
     framed = " (camera-framed: no extrinsics, not dispatchable until calibrated)" if result["camera_framed"] else ""
@@ -233,10 +235,7 @@ def format_import(result: dict[str, Any]) -> str:
 
 def _sam_masks(obs, prompts_file: Path, checkpoint: str | None, model=None):
     """The observation with instance masks from SAM / SAM2 prompted as the JSON file says."""
-    import json
-    from dataclasses import replace as _replace
-
-    from pipeline.observation.sam import MaskPrompt, SamSegmenter, SegmentationConfig
+    from pipeline.observation.sam import MaskPrompt, SamSegmenter, SegmentationConfig  # heavy: loads torch
 
     try:
         items = json.loads(prompts_file.read_text())
@@ -262,4 +261,4 @@ def _sam_masks(obs, prompts_file: Path, checkpoint: str | None, model=None):
     except ValueError as e:
         raise SceneImportError(prompts_file, "sam prompts", str(e))
     names = {int(i): str(n) for i, n in seg.instance_names.items()}
-    return _replace(obs, instance_masks=seg.instance_masks, instance_names=names), seg.backend
+    return replace(obs, instance_masks=seg.instance_masks, instance_names=names), seg.backend

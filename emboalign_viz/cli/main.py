@@ -1,17 +1,28 @@
-"""`emboalign-viz`: a thin layer over functions that the tests call directly."""
+"""`emboalign-viz`: the argument tree, and which command module runs each command.
+
+Every command is a thin layer over functions that the tests call directly; each command group has
+its module here (`run`, `app`, `bench`, `constraints`, `report`, `robot`, `imports`, `gpu`, `session`).
+`app` and `robot` are imported when their command runs, so `--help` and the other commands do not
+load viser or open3d.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from pipeline.core.config import FALLBACKS, SCOPE_MODES, TASKS
 
-
-class UsageError(Exception):
-    """Bad input from the command line: printed without a traceback, exit code 2."""
+from emboalign_viz.cli.bench import cmd_bench
+from emboalign_viz.cli.common import UsageError
+from emboalign_viz.cli.constraints import cmd_constraints
+from emboalign_viz.cli.gpu import cmd_gpu_check
+from emboalign_viz.cli.imports import cmd_import
+from emboalign_viz.cli.report import cmd_report
+from emboalign_viz.cli.run import cmd_run
+from emboalign_viz.cli.session import cmd_session
+from emboalign_viz.store import SessionError
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
@@ -35,7 +46,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_backend_options(p: argparse.ArgumentParser, depth_flag: str = "--depth") -> None:
-    """--plausibility / --tracker / --depth / --video / --vlm / --device (pipeline/backends.py)."""
+    """--plausibility / --tracker / --depth / --video / --vlm / --grasp / --device (pipeline/graph/backends.py)."""
     g = p.add_argument_group("backends", "which backend runs a stage (default: the embedded one); "
                                          "see docs/models.md")
     g.add_argument("--plausibility", default=None, metavar="NAME", help="embedded | vjepa2[:CHECKPOINT]")
@@ -49,20 +60,8 @@ def add_backend_options(p: argparse.ArgumentParser, depth_flag: str = "--depth")
     g.add_argument("--device", default=None, help="torch device of the real backends (default cpu)")
 
 
-def backend_choice_from_args(args):
-    """The BackendChoice the flags ask for (UsageError on a bad name)."""
-    from pipeline.graph.backends import BackendChoice
-
-    picked = {k: getattr(args, a) for k, a in (("plausibility", "plausibility"), ("tracking", "tracker"),
-                                                ("depth", "depth_backend"), ("video", "video"), ("vlm", "vlm"),
-                                                ("grasp", "grasp"), ("device", "device")) if getattr(args, a, None)}
-    try:
-        return BackendChoice(**picked).validate()
-    except ValueError as e:
-        raise UsageError(str(e))
-
-
 def build_parser() -> argparse.ArgumentParser:
+    """Every command, subcommand and flag of `emboalign-viz`."""
     parser = argparse.ArgumentParser(
         prog="emboalign-viz",
         description="Visual debugger for the EmboAlign pipeline (video rollouts + constraints).",
@@ -172,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("gpu-check", help="run each real model backend on a GPU and print throughput "
                                          "(skips cleanly without a GPU)", add_help=False)
-    p.add_argument("gpu_args", nargs=argparse.REMAINDER, help="options of emboalign_viz/gpu_check.py (--help)")
+    p.add_argument("gpu_args", nargs=argparse.REMAINDER, help="options of emboalign_viz/bench/gpu.py (--help)")
 
     p = sub.add_parser("session", help="sessions on disk")
     ssub = p.add_subparsers(dest="session", required=True)
@@ -183,218 +182,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _print_json(obj) -> None:
-    sys.stdout.write(json.dumps(obj, default=_json_default) + "\n")
+def _cmd_app(args) -> int:
+    from emboalign_viz.cli.app import cmd_app  # heavy: viser loads only for demo / open / app
+
+    return cmd_app(args)
 
 
-def _json_default(o):
-    import numpy as np
+def _cmd_robot(args) -> int:
+    from emboalign_viz.cli import robot  # heavy: the robot stack loads open3d (through pipeline.sim)
 
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    return robot.cmd_robot_sim(args) if args.command == "robot-sim" else robot.cmd_dispatch(args)
 
 
-def cmd_run(args) -> int:
-    from emboalign_viz.runner import config_from_args, format_summary, run_headless
-
-    cfg = config_from_args(args)
-    summary = run_headless(cfg, store=args.store, program=args.program, rerun=not args.no_rerun,
-                           quiet_progress=False, backends=backend_choice_from_args(args))
-    sys.stdout.write(format_summary(summary) + "\n")
-    if args.json:
-        _print_json(summary)
-    return 0
-
-
-def cmd_bench(args) -> int:
-    if args.bench == "tasks":
-        from emboalign_viz.bench.tasks import bench_tasks, format_bench_tasks
-
-        tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
-        bad = [t for t in tasks if t not in TASKS]
-        if bad:
-            raise UsageError(f"--tasks: unknown task(s) {bad}; expected a subset of {', '.join(TASKS)}")
-        if args.trials < 1:
-            raise UsageError(f"--trials: expected >= 1, got {args.trials}")
-        result = bench_tasks(tasks=tasks, trials=args.trials, store=args.store, n_rollouts=args.n,
-                             n_frames=args.frames)
-        sys.stdout.write(format_bench_tasks(result) + "\n")
-        if args.json:
-            _print_json(result)
-        return 0
-    if args.bench == "viewer":
-        import contextlib
-
-        from emboalign_viz.bench.viewer import bench_viewer
-
-        if args.json:  # viser prints its banner to stdout; keep stdout one JSON object
-            with contextlib.redirect_stdout(sys.stderr):
-                result = bench_viewer(args.n, args.frames, out=False)
-            _print_json(result)
-        else:
-            bench_viewer(args.n, args.frames)
-        return 0
-    if args.bench == "optimize":
-        from emboalign_viz.bench.tasks import bench_optimize_cli
-
-        result = bench_optimize_cli(T=args.frames)
-    else:
-        from emboalign_viz.bench.tasks import bench_rescore_cli
-
-        result = bench_rescore_cli(n=args.n, t=args.frames)
-    if args.json:
-        _print_json(result)
-    else:
-        for k, v in result.items():
-            sys.stdout.write(f"{k:>14}: {v}\n")
-    return 0
-
-
-def cmd_constraints(args) -> int:
-    from pipeline.constraints import check_program
-
-    if args.constraints == "export-rekep":
-        from emboalign_viz.runner import export_program_rekep
-
-        export_program_rekep(args.program, args.folder)
-        sys.stdout.write(f"wrote {args.folder}\n")
-        return 0
-    keypoints = None
-    if args.keypoints is not None:
-        keypoints = _read_keypoints(args.keypoints)
-    ee = None
-    if args.ee is not None:
-        try:
-            ee = [float(x) for x in args.ee.split(",")]
-        except ValueError:
-            ee = []
-        if len(ee) != 3:
-            raise UsageError(f"--ee: expected three numbers x,y,z in metres, got {args.ee!r}")
-    if not args.program.exists():
-        raise UsageError(f"{args.program}: no such file or folder (expected a .py program or a ReKep folder)")
-    import numpy as np
-
-    report = check_program(args.program, None if keypoints is None else np.asarray(keypoints),
-                           None if ee is None else np.asarray(ee))
-    if args.json:
-        _print_json(report.to_dict())
-    else:
-        sys.stdout.write(report.format_text() + "\n")
-    return 0 if report.ok else 1
-
-
-def _read_keypoints(path: Path):
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise UsageError(f"{path}: no such file (expected a JSON K x 3 list of keypoint positions)")
-    except json.JSONDecodeError as e:
-        raise UsageError(f"{path}: not valid JSON ({e.msg} at line {e.lineno}); expected a K x 3 list")
-    if isinstance(data, dict) and "init_keypoint_positions" in data:
-        data = data["init_keypoint_positions"]
-    ok = isinstance(data, list) and data and all(
-        isinstance(r, list) and len(r) == 3 and all(isinstance(x, (int, float)) for x in r) for r in data)
-    if not ok:
-        raise UsageError(f"{path}: expected a non-empty JSON list of [x, y, z] number triples (metres)")
-    return data
-
-
-def cmd_session(args) -> int:
-    from emboalign_viz.store.sessions import SessionStore, validate_main
-
-    if args.session == "validate":
-        return validate_main(args.dir, out=lambda line: sys.stdout.write(line + "\n"))
-    from emboalign_viz.runner import resolve_store
-
-    store = SessionStore(resolve_store(args.store))
-    for row in store.list(include_corrupt=True):
-        sys.stdout.write(json.dumps(row.to_dict(), default=_json_default) + "\n")
-    return 0
-
-
-def cmd_app(args) -> int:
-    from emboalign_viz.cli import app as app_cli
-    try:
-        if args.command == "demo":
-            app_cli.demo(args.task, args.seed, args.host, args.port, args.store)
-        elif args.command == "open":
-            app_cli.open_session(args.session_dir, args.host, args.port, rollout=args.rollout, frame=args.frame)
-        else:
-            app_cli.app(args.store, args.host, args.port)
-    except app_cli.PortBusy as e:
-        raise UsageError(str(e))
-    return 0
-
-
-def cmd_report(args) -> int:
-    from emboalign_viz.report.tables import report_cli
-    from emboalign_viz.runner import resolve_store
-
-    return report_cli(store=resolve_store(args.store), out=args.out, json_out=args.json, tasks=args.task,
-                      tags=args.tag, authors=args.author, include_benchmark=args.include_benchmark)
-
-
-def cmd_robot_sim(args) -> int:
-    from pipeline.robot.simulator import robot_sim_main
-
-    return robot_sim_main(args.host, args.dashboard_port, args.feedback_port)
-
-
-def cmd_dispatch(args) -> int:
-    from emboalign_viz.cli.dispatch import dispatch_session
-    from pipeline.robot.client import DobotConnectionError, DobotTimeout
-
-    if not args.session_dir.is_dir():
-        raise UsageError(f"{args.session_dir}: no such session directory")
-    try:
-        result = dispatch_session(args.session_dir, args.host, arm=args.arm, dashboard_port=args.dashboard_port,
-                                  feedback_port=args.feedback_port, source=args.source,
-                                  out=lambda line: sys.stdout.write(line + "\n"))
-    except (DobotConnectionError, DobotTimeout) as e:
-        raise UsageError(f"cannot reach the controller: {e}")
-    if args.json:
-        _print_json(result)
-    if not args.arm:
-        return 0 if result["preflight"]["ok"] else 1
-    return 0 if result["outcome"] == "completed" else 1
-
-
-def cmd_import(args) -> int:
-    from emboalign_viz.cli.imports import format_import, import_scene
-
-    result = import_scene(rgb=args.rgb, depth=args.depth, intrinsics=args.intrinsics, instruction=args.instruction,
-                          depth_format=args.depth_format, size=args.size, extrinsics=args.extrinsics,
-                          rollouts=args.rollouts, rollout_depth=args.rollout_depth, masks=args.masks,
-                          constraints=args.constraints, store=args.store, frames=args.frames, seed=args.seed,
-                          quiet_progress=False, sam_prompts=args.sam, sam_checkpoint=args.sam_checkpoint,
-                          backends=backend_choice_from_args(args))
-    sys.stdout.write(format_import(result) + "\n")
-    if args.json:
-        _print_json(result)
-    return 1 if result["errors"] else 0
+HANDLERS = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session,
+            "report": cmd_report, "demo": _cmd_app, "open": _cmd_app, "app": _cmd_app,
+            "robot-sim": _cmd_robot, "dispatch": _cmd_robot, "import": cmd_import}
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["gpu-check"]:  # its options are gpu_check.py's own (argparse would eat --help)
-        from emboalign_viz.bench.gpu import main as gpu_main
-
-        return gpu_main(argv[1:])
+    if argv[:1] == ["gpu-check"]:  # its options are bench/gpu.py's own (argparse would eat --help)
+        return cmd_gpu_check(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session,
-                "report": cmd_report, "demo": cmd_app, "open": cmd_app, "app": cmd_app,
-                "robot-sim": cmd_robot_sim, "dispatch": cmd_dispatch, "import": cmd_import}
-    from emboalign_viz.store.schema import SessionError
-
     try:
-        return handlers[args.command](args)
+        return HANDLERS[args.command](args)
     except SessionError as e:
         sys.stderr.write(f"emboalign-viz {args.command}: error: {e}\n")
         return 2

@@ -60,6 +60,7 @@ for _module in (_types, _config):
 
 
 def registered_types() -> dict[str, type]:
+    """The dataclasses the codec stores by class name (a copy of the registry)."""
     return dict(_REGISTRY)
 
 
@@ -80,6 +81,7 @@ class Encoder:
         self.verify_video = verify_video
 
     def add_array(self, path: str, arr: np.ndarray) -> str:
+        """Keep ``arr`` for the npz under a key made from its tree path (unique); returns the key."""
         key = _KEY_RE.sub("_", path) or "array"
         base, n = key, 1
         while key in self.arrays:
@@ -89,6 +91,7 @@ class Encoder:
         return key
 
     def add_file(self, name: str, data: bytes) -> str:
+        """Keep ``data`` as a side file named ``name`` (numbered if taken); returns the name used."""
         stem, dot, ext = name.rpartition(".")
         base, n = (stem, 1) if dot else (name, 1)
         while name in self.files:
@@ -98,6 +101,7 @@ class Encoder:
         return name
 
     def encode(self, value: Any, path: str = "value") -> Any:
+        """The JSON tree of ``value``; ``path`` names it in errors and array keys."""
         if value is None or isinstance(value, (bool, str)):
             return value
         if isinstance(value, np.ndarray):
@@ -274,9 +278,11 @@ class Decoder:
         self._file_cache: dict[str, bytes] = {}
 
     def fail(self, path: str, message: str, file: str | None = None) -> SessionError:
+        """The error to raise for ``path`` (in the JSON file unless ``file`` is given)."""
         return SessionError(file or self.json_file, path, message)
 
     def array(self, key: Any, path: str) -> np.ndarray:
+        """The array stored under ``key``, referenced from ``path``."""
         if not isinstance(key, str):
             raise self.fail(path, f"expected an array key (string), got {type(key).__name__}")
         try:
@@ -285,6 +291,7 @@ class Decoder:
             raise self.fail(key, f"array missing (referenced by {path} in {self.json_file})", self.npz_file) from None
 
     def file(self, name: Any, path: str) -> bytes:
+        """The bytes of side file ``name`` (read once), referenced from ``path``."""
         if not isinstance(name, str) or "/" in name or "\\" in name or name.startswith("."):
             raise self.fail(path, f"expected a side-file name in the same folder, got {name!r}")
         if name not in self._file_cache:
@@ -295,6 +302,7 @@ class Decoder:
         return self._file_cache[name]
 
     def decode(self, node: Any, path: str = "value") -> Any:
+        """The value of a JSON tree node at ``path``, its dataclass fields checked against their annotations."""
         if node is None or isinstance(node, (bool, str, int, float)):
             return node
         if isinstance(node, list):

@@ -12,11 +12,14 @@ import numpy as np
 
 from pipeline.constraints.parse import parse_program
 from pipeline.constraints.rekep import import_rekep
-from pipeline.constraints.sandbox.host import Sandbox, SandboxConfig
+from pipeline.constraints.sandbox.host import Sandbox
+from pipeline.constraints.sandbox.records import SandboxConfig
 
 
 @dataclass(frozen=True)
 class CheckRow:
+    """One constraint's line of the report: its value on the given inputs, or why it has none."""
+
     name: str
     scope: str  # "goal" | "path" | "uniform"
     stage: int
@@ -27,6 +30,7 @@ class CheckRow:
 
     @property
     def satisfied(self) -> bool | None:
+        """value <= 0; None when it failed."""
         return None if self.value is None else self.value <= 0.0
 
 
@@ -43,9 +47,11 @@ class CheckReport:
 
     @property
     def ok(self) -> bool:
+        """Every constraint compiled and evaluated (and there is at least one)."""
         return self.program_error is None and bool(self.rows) and all(r.error is None for r in self.rows)
 
     def to_dict(self) -> dict[str, Any]:
+        """The report as JSON-ready data (`--json`)."""
         return {
             "ok": self.ok,
             "source": self.source_path,
@@ -57,6 +63,7 @@ class CheckReport:
         }
 
     def format_text(self) -> str:
+        """The report as text, one line per constraint."""
         lines = [f"program: {self.source_path or '<source>'}  stages: {self.num_stages}  keypoints: {self.num_keypoints}"]
         if self.program_error:
             lines.append(f"program error: {self.program_error}")

@@ -1,4 +1,8 @@
-"""Time scopes and the spatial cost of Eq. 2 (DESIGN.md section 4)."""
+"""Time scopes and the spatial cost of Eq. 2: squared hinges of the constraint values, summed over each scope.
+
+A path constraint counts at every timestep of its stage's window, a goal constraint at the window's
+last timestep (or every timestep, in the "uniform" mode of Eq. 2 as printed).
+"""
 
 from __future__ import annotations
 

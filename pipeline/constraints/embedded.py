@@ -1,5 +1,6 @@
 """The embedded "VLM": one recorded constraint program per task, written the way a VLM writes them
-(ReKep style, DESIGN.md section 4), with keypoint indices filled in from the proposed keypoints.
+(ReKep style: `def stageN_{subgoal|path}_constraintM(end_effector, keypoints)` functions, <= 0 when
+satisfied), with keypoint indices filled in from the proposed keypoints.
 
 Keypoints are chosen by object name and by geometric role (nearest the object's top centre,
 highest, farthest pair, ...), computed from `Keypoints.xyz`, never by fixed index; the numbers in
@@ -13,10 +14,12 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.constraints.base import VlmAnswer
+from pipeline.core.context import StageContext
+from pipeline.core.types import Keypoints, Observation
 from pipeline.sim import _geometry as geo
 from pipeline.sim._script import releases
 from pipeline.sim._world import WorldSpec, arm_pose
-from pipeline.core.types import Keypoints
 
 HELPER = '''def keypoint_distance_change(keypoints, i, j, d0):
     """How far the distance between keypoints i and j has drifted from its initial value d0 (m)."""
@@ -318,3 +321,21 @@ def recorded_program(world: WorldSpec, keypoints: Keypoints) -> tuple[str, dict[
         "init_keypoint_positions": np.asarray(keypoints.xyz, dtype=np.float64).tolist(),
     }
     return source, meta
+
+
+class RecordedProgramWriter:
+    """The embedded `ConstraintWriter`: the recorded program of the tabletop world's task.
+
+    It reads the task and the numbers a VLM would estimate from the image from the world spec; the
+    observation is not looked at.
+    """
+
+    name = "embedded:recorded-program"
+
+    def __init__(self, world: WorldSpec) -> None:
+        self.world = world
+
+    def write(self, observation: Observation, keypoints: Keypoints, ctx: StageContext | None = None) -> VlmAnswer:
+        """The program over `keypoints`, with its ReKep metadata (`recorded_program`)."""
+        source, meta = recorded_program(self.world, keypoints)
+        return VlmAnswer(source=source, metadata=meta)

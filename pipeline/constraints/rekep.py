@@ -21,7 +21,8 @@ from pathlib import Path
 
 from pipeline.core.types import ConstraintProgram
 
-from pipeline.constraints.parse import REKEP_NAME, analyze
+from pipeline.constraints.analysis import analyze
+from pipeline.constraints.parse import REKEP_NAME
 
 FILE_RE = re.compile(r"^stage(\d+)_(subgoal|path)_constraints\.txt$")
 

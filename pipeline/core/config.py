@@ -17,7 +17,8 @@ SCOPE_MODES: tuple[str, ...] = ("scoped", "uniform")
 
 @dataclass(frozen=True)
 class OptimizeConfig:
-    """Eq. 6 as implemented (DESIGN.md section 5c)."""
+    """Eq. 6 as implemented: xi_t = (p_t, r_t), a position in metres and a rotation vector relative to
+    xi0_t's orientation, normalised by the workspace box and +-pi; fidelity ||p_t - p0_t||^2 + w_rot ||r_t||^2."""
 
     lam: float = 0.1  # lambda: weight of the fidelity term
     w_rot: float = 0.1  # weight of the rotation part of the fidelity term, per rad^2
@@ -69,6 +70,7 @@ class PipelineConfig:
             raise ValueError(f"config.width/height: at least 32 px, got {self.width}x{self.height}")
 
     def to_dict(self) -> dict[str, Any]:
+        """The config as plain JSON-able data (what the session manifest stores)."""
         return asdict(self)
 
     @staticmethod

@@ -30,9 +30,11 @@ class StageContext:
     cancel_event: threading.Event = field(default_factory=threading.Event)
 
     def progress(self, fraction: float, text: str = "") -> None:
+        """Report `fraction` (clipped to [0, 1]) of this stage's work done, with a short text."""
         self.on_progress(min(max(float(fraction), 0.0), 1.0), text)
 
     def cancelled(self) -> bool:
+        """Whether the user asked to stop."""
         return self.cancel_event.is_set()
 
     def check(self) -> None:

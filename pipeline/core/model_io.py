@@ -8,6 +8,7 @@ pays for it.
 
 from __future__ import annotations
 
+import importlib
 import os
 import queue
 import re
@@ -35,8 +36,6 @@ class ExternalCommandError(RuntimeError):
 
 def require(module: str, what: str) -> Any:
     """Import an optional heavy dependency, or raise ImportError naming the extra to install."""
-    import importlib
-
     try:
         return importlib.import_module(module)
     except ImportError as e:
@@ -111,6 +110,11 @@ def format_command(template: str, values: dict[str, str]) -> list[str]:
         ) from None
     except (IndexError, ValueError) as e:
         raise ValueError(f"command template {template!r} is not a valid format string: {e}") from None
+
+
+def natural_path_key(path: Any) -> list[Any]:
+    """Sort key for the files an external command wrote: digit runs of the whole path compare as numbers."""
+    return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", str(path))]
 
 
 def run_command(

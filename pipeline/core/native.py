@@ -19,7 +19,7 @@ def ensure_native_libraries() -> None:
     except OSError:
         pass
     try:
-        import libusb_package
+        import libusb_package  # optional: only where the system has no libusb (Linux wheels)
     except ImportError:
         return  # open3d will say what is missing when it is imported
     path = os.path.join(os.path.dirname(libusb_package.__file__), "libusb-1.0.so")

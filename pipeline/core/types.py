@@ -98,6 +98,7 @@ class Keypoints:
 
     @property
     def count(self) -> int:
+        """K, the number of keypoints."""
         return int(self.uv.shape[0])
 
 
@@ -133,6 +134,7 @@ class ConstraintProgram:
 
     @property
     def names(self) -> tuple[str, ...]:
+        """The constraint names, in the order of the value columns."""
         return tuple(c.name for c in self.constraints)
 
 
@@ -149,12 +151,15 @@ class Rollout:
 
 @dataclass(frozen=True)
 class RolloutSet:
+    """The N candidate rollouts of one rollouts stage run, and who made them."""
+
     rollouts: tuple[Rollout, ...]
     backend: str
     seed: int
 
     @property
     def count(self) -> int:
+        """N, the number of rollouts."""
         return len(self.rollouts)
 
 
@@ -239,6 +244,8 @@ class RolloutCost:
 
 @dataclass(frozen=True)
 class Decision:
+    """Selection's verdict on one rollout, with the reason in words and numbers."""
+
     rollout: int
     rank: int  # 0 = most plausible
     s_vis: float
@@ -250,6 +257,8 @@ class Decision:
 
 @dataclass(frozen=True)
 class Selection:
+    """Eq. 5 over every rollout: the accepted one (None: none) and each decision."""
+
     accepted: int | None
     decisions: tuple[Decision, ...]  # one per rollout, in s_vis rank order
     eps: float
@@ -330,6 +339,7 @@ class Tracks:
     tracks: tuple[Track2D, ...]
 
     def get(self, rollout: int) -> Track2D | None:
+        """The 2D tracks of `rollout`, None if it was not tracked."""
         for t in self.tracks:
             if t.rollout == rollout:
                 return t
@@ -343,6 +353,7 @@ class Lifted:
     tracks: tuple[Track3D, ...]
 
     def get(self, rollout: int) -> Track3D | None:
+        """The lifted tracks of `rollout`, None if it was not lifted."""
         for t in self.tracks:
             if t.rollout == rollout:
                 return t
@@ -351,10 +362,13 @@ class Lifted:
 
 @dataclass(frozen=True)
 class SelectionResult:
+    """The selection stage's output: the selection and the spatial cost of each lifted rollout."""
+
     selection: Selection
     costs: tuple[RolloutCost, ...]  # one per lifted rollout
 
     def cost(self, rollout: int) -> RolloutCost | None:
+        """The spatial cost of `rollout`, None if it was not lifted."""
         for c in self.costs:
             if c.rollout == rollout:
                 return c
@@ -363,6 +377,8 @@ class SelectionResult:
 
 @dataclass(frozen=True)
 class OptimizeResult:
+    """The optimize stage's output: the optimized trajectory and every iterate."""
+
     trajectory: Trajectory
     trace: OptTrace
 

@@ -1,4 +1,4 @@
-"""Video depth from files (`pipeline.depth.lifting.VideoDepth`): depth that a model computed elsewhere.
+"""Video depth from files (a `pipeline.depth.base.VideoDepth`): depth that a model computed elsewhere.
 
 The folder holds one entry per rollout, in the videos' natural sort order or matched by name:
 
@@ -20,10 +20,11 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
+from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.observation.files import SceneImportError
 from pipeline.core.types import Rollout
-from pipeline.rollouts.folder import crop_resize, natural_key, resample_plan
+from pipeline.rollouts.frames import crop_resize, natural_key, resample_plan
 
 FRAME_EXTENSIONS = (".npy", ".png")
 
@@ -45,7 +46,13 @@ class FileDepth:
         self.name = f"files:{self.folder.name}"
         self.last_plans: dict[int, dict[str, Any]] = {}
 
+    @classmethod
+    def from_choice(cls, arg: str, *, device: str, config: PipelineConfig) -> "FileDepth":
+        """`--depth files:DIR`: the depth files in DIR, in natural sort order."""
+        return cls(arg)
+
     def entries(self) -> list[Path]:
+        """The folder's per-rollout entries (sub-folders and .npy files), in natural sort order."""
         if not self.folder.is_dir():
             raise SceneImportError(self.folder, "rollout depth", "no such folder")
         out = [p for p in self.folder.iterdir()

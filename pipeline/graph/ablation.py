@@ -17,12 +17,15 @@ import numpy as np
 
 from pipeline.core.context import StageContext
 from pipeline.graph.trial import Trial
+from pipeline.optimize import heuristic_trajectory
 
 VARIANTS: tuple[str, ...] = ("constraints-only", "video-only", "+selection", "+opt")
 
 
 @dataclass(frozen=True)
 class VariantOutcome:
+    """How one ablation variant ended on the trial."""
+
     variant: str
     success: bool
     reason: str
@@ -43,8 +46,6 @@ def _executed(trial: Trial, variant: str, traj, grasp) -> VariantOutcome:
 
 def run_variants(trial: Trial, ctx: StageContext | None = None) -> dict[str, VariantOutcome]:
     """Run the four variants on a trial (runs the trial's own stages first if needed)."""
-    from pipeline.optimize.solver import heuristic_trajectory
-
     ctx = ctx or StageContext()
     trial.run_all(ctx.sub(0.0, 0.7))
     out: dict[str, VariantOutcome] = {}

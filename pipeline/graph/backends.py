@@ -11,25 +11,42 @@ never waits for a model; their names come from the choice, so the stage bar show
 | tracking | `embedded`, `cotracker3[:REPO_DIR]` (CC BY-NC 4.0) |
 | depth | `embedded`, `depth-anything[:CHECKPOINT]`, `files:DIR`, `command:TEMPLATE` |
 | video | `embedded`, `folder:DIR`, `wan[:MODEL_DIR]`, `command:TEMPLATE` |
-| vlm | `embedded`, `openai[:MODEL]` (base URL and key from the environment, see pipeline/vlm.py) |
-| grasp | `embedded` (the antipodal sampler), `contact-graspnet:MODULE:FUNCTION` (pipeline/grasp_external.py) |
+| vlm | `embedded`, `openai[:MODEL]` (base URL and key from the environment, see pipeline/constraints/openai.py) |
+| grasp | `embedded` (the antipodal sampler), `contact-graspnet:MODULE:FUNCTION` (pipeline/grasp/contact_graspnet.py) |
+
+Each stage package's `BACKENDS` says where the class of each name lives ("module:Class"); a real
+backend's class reads the rest of its choice in `from_choice(arg, device=..., config=...)`.
 """
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Callable
 
-STAGES_WITH_CHOICE = ("plausibility", "tracking", "depth", "video", "vlm", "grasp")
-_FIELD = {"plausibility": "plausibility", "tracking": "tracker", "depth": "depth", "video": "video", "vlm": "vlm"}
-KINDS = {
-    "plausibility": ("embedded", "vjepa2"),
-    "tracking": ("embedded", "cotracker3"),
-    "depth": ("embedded", "depth-anything", "files", "command"),
-    "video": ("embedded", "folder", "wan", "command"),
-    "vlm": ("embedded", "openai"),
-    "grasp": ("embedded", "contact-graspnet"),
+import numpy as np
+
+from pipeline import constraints, depth, grasp, plausibility, rollouts, tracking
+from pipeline.constraints import OpenAIChatConfig
+from pipeline.core.config import PipelineConfig
+from pipeline.depth import EmbeddedDepth, EmbeddedDepthConfig
+from pipeline.grasp import AntipodalConfig, AntipodalGrasp
+from pipeline.plausibility import EmbeddedPlausibility, EmbeddedPlausibilityConfig
+from pipeline.tracking import LKConfig, LucasKanadeTracker
+
+# The backends of each stage with a choice, by name (the flag's value up to the first ":").
+STAGE_BACKENDS: dict[str, dict[str, str]] = {
+    "plausibility": plausibility.BACKENDS,
+    "tracking": tracking.BACKENDS,
+    "depth": depth.BACKENDS,
+    "video": rollouts.BACKENDS,
+    "vlm": constraints.BACKENDS,
+    "grasp": grasp.BACKENDS,
 }
+STAGES_WITH_CHOICE = tuple(STAGE_BACKENDS)
+KINDS = {stage: tuple(table) for stage, table in STAGE_BACKENDS.items()}
+_FIELD = {"plausibility": "plausibility", "tracking": "tracker", "depth": "depth", "video": "video", "vlm": "vlm",
+          "grasp": "grasp"}  # the `Backends` field of each stage
 
 
 @dataclass(frozen=True)
@@ -45,6 +62,7 @@ class BackendChoice:
     device: str = "cpu"
 
     def validate(self) -> "BackendChoice":
+        """Raise ValueError naming the flag and the names it takes; returns self."""
         for stage in STAGES_WITH_CHOICE:
             value = getattr(self, stage)
             kind, _, arg = str(value).partition(":")
@@ -57,15 +75,57 @@ class BackendChoice:
 
     @property
     def is_embedded(self) -> bool:
+        """Whether every stage uses its embedded backend."""
         return all(getattr(self, s) == "embedded" for s in STAGES_WITH_CHOICE)
 
     def to_dict(self) -> dict[str, str]:
+        """The choice as stored in the session manifest (`manifest.backends`)."""
         return asdict(self)
 
     @staticmethod
     def from_dict(d: dict[str, Any] | None) -> "BackendChoice":
+        """Inverse of `to_dict` (validated); unknown keys are ignored."""
         names = {f.name for f in fields(BackendChoice)}
         return BackendChoice(**{k: str(v) for k, v in (d or {}).items() if k in names}).validate()
+
+
+@dataclass
+class Backends:
+    """The backend of every stage with a choice of backend."""
+
+    plausibility: Any
+    tracker: Any
+    depth: Any
+    grasp: Any
+    video: Any = None  # pipeline.rollouts.VideoGenerator; None: the embedded tabletop's video model
+    vlm: Any = None  # pipeline.constraints.ConstraintWriter; None: the embedded tabletop's recorded program
+
+    @property
+    def names(self) -> dict[str, str]:
+        """Backend name by stage; "video" and "vlm" only when set (the fingerprints hash this)."""
+        out = {
+            "plausibility": self.plausibility.name,
+            "tracking": self.tracker.name,
+            "depth": self.depth.name,
+            "grasp": self.grasp.name,
+        }
+        if self.video is not None:
+            out["video"] = self.video.name
+        if self.vlm is not None:
+            out["vlm"] = self.vlm.name
+        return out
+
+
+def embedded_backends(config: PipelineConfig, rendered_depth: Callable[[int], np.ndarray]) -> Backends:
+    """The offline CPU backends; the embedded depth backend reads `rendered_depth(rollout index)`."""
+    return Backends(
+        plausibility=EmbeddedPlausibility(
+            EmbeddedPlausibilityConfig(context=config.plausibility_context, predict=config.plausibility_predict)
+        ),
+        tracker=LucasKanadeTracker(LKConfig()),
+        depth=EmbeddedDepth(rendered_depth, EmbeddedDepthConfig(seed=config.seed)),
+        grasp=AntipodalGrasp(AntipodalConfig(seed=config.seed)),
+    )
 
 
 class Lazy:
@@ -78,9 +138,11 @@ class Lazy:
 
     @property
     def loaded(self) -> bool:
+        """Whether the backend has been built."""
         return self._backend is not None
 
     def get(self) -> Any:
+        """The backend, built now if it was not yet."""
         if self._backend is None:
             self._backend = self._factory()
         return self._backend
@@ -91,93 +153,31 @@ class Lazy:
         return getattr(self.get(), attr)
 
 
-def _plausibility(value: str, device: str, config) -> Lazy:
-    def build():
-        from pipeline.plausibility.vjepa2 import plausibility_backend
-
-        return plausibility_backend(value, device=device, context=config.plausibility_context,
-                                    predict=config.plausibility_predict)
-    return Lazy(value, build)
+def load(spec: str) -> Any:
+    """The class a "module:Class" string names; its module is imported now."""
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)
 
 
-def _tracker(value: str, device: str) -> Lazy:
-    _, _, repo = value.partition(":")
-
-    def build():
-        from pipeline.tracking.cotracker3 import CoTracker3, CoTrackerConfig
-
-        return CoTracker3(CoTrackerConfig.from_env(repo_dir=repo or None, device=device))
-    return Lazy(value, build)
-
-
-def _depth(value: str, device: str) -> Lazy:
+def build_backend(stage: str, value: str, device: str, config: PipelineConfig) -> Any:
+    """The real backend `value` names for `stage` (e.g. "vjepa2:/models/v"), built now."""
     kind, _, arg = value.partition(":")
-
-    def build():
-        if kind == "files":
-            from pipeline.depth.files import FileDepth
-
-            return FileDepth(arg)
-        from pipeline.depth import depth_anything as da
-        if kind == "command":
-            return da.ExternalVideoDepth(da.ExternalDepthConfig(command=arg))
-        cfg = da.DepthAnythingConfig(device=device, **({"checkpoint": arg} if arg else {}))
-        return da.DepthAnythingV2Depth(cfg)
-    return Lazy(value, build)
-
-
-def _video(value: str, device: str) -> Lazy:
-    kind, _, arg = value.partition(":")
-
-    def build():
-        if kind == "folder":
-            from pipeline.rollouts.folder import FolderVideos
-
-            return FolderVideos(arg)
-        from pipeline.rollouts import wan as vg
-        if kind == "command":
-            return vg.ExternalCommandVideos(vg.ExternalVideosConfig(command=arg))
-        cfg = vg.WanI2VConfig(device=device, **({"model_id": arg} if arg else {}))
-        return vg.WanI2VGenerator(cfg)
-    return Lazy(value, build)
-
-
-def _vlm(value: str) -> Lazy:
-    _, _, model = value.partition(":")
-
-    def build():
-        from pipeline.constraints.openai import OpenAIChatConfig, OpenAIChatVLM
-
-        return OpenAIChatVLM(OpenAIChatConfig.from_env(model=model or None))
-    return Lazy(value, build)
-
-
-def _grasp(value: str) -> Lazy:
-    _, _, entry = value.partition(":")
-
-    def build():
-        from pipeline.grasp.contact_graspnet import ContactGraspNetAdapter, ContactGraspNetConfig
-
-        return ContactGraspNetAdapter(ContactGraspNetConfig(entry_point=entry))
-    return Lazy(value, build)
+    cls = load(STAGE_BACKENDS[stage][kind])
+    if kind == "openai":  # OpenAIChatVLM takes its config, which reads the model from the choice or the environment
+        return cls(OpenAIChatConfig.from_env(model=arg or None))
+    return cls.from_choice(arg, device=device, config=config)
 
 
 def apply_choice(trial, choice: BackendChoice) -> None:
     """Put the chosen backends into `trial.backends` (the embedded ones stay where "embedded")."""
     choice.validate()
-    cfg = trial.config
-    b = trial.backends
     changes: dict[str, Any] = {}
-    if choice.plausibility != "embedded":
-        changes["plausibility"] = _plausibility(choice.plausibility, choice.device, cfg)
-    if choice.tracking != "embedded":
-        changes["tracker"] = _tracker(choice.tracking, choice.device)
-    if choice.depth != "embedded":
-        changes["depth"] = _depth(choice.depth, choice.device)
-    if choice.video != "embedded":
-        changes["video"] = _video(choice.video, choice.device)
-    if choice.vlm != "embedded":
-        changes["vlm"] = _vlm(choice.vlm)
-    if choice.grasp != "embedded":
-        changes["grasp"] = _grasp(choice.grasp)
-    trial.backends = replace(b, **changes)
+    for stage in STAGES_WITH_CHOICE:
+        value = getattr(choice, stage)
+        if value != "embedded":
+            changes[_FIELD[stage]] = Lazy(value, _factory(stage, value, choice.device, trial.config))
+    trial.backends = replace(trial.backends, **changes)
+
+
+def _factory(stage: str, value: str, device: str, config: PipelineConfig) -> Callable[[], Any]:
+    return lambda: build_backend(stage, value, device, config)

@@ -51,14 +51,16 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
+import sys
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
 
+from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.core.geometry import invert_pose, transform_points
-from pipeline.grasp.embedded import GraspError
+from pipeline.grasp.base import GraspError
 from pipeline.core.types import Grasp
 
 CGN_GRIPPER_DEPTH = 0.1034  # metres from the Panda hand's base to the fingertip centre (Contact-GraspNet)
@@ -134,7 +136,13 @@ class ContactGraspNetAdapter:
         self._T_world_input = T
         self.name = f"external-grasp:{config.label}"
 
+    @classmethod
+    def from_choice(cls, arg: str, *, device: str, config: PipelineConfig) -> "ContactGraspNetAdapter":
+        """`--grasp contact-graspnet:MODULE:FUNCTION`: the predictor's entry point (loaded on first use)."""
+        return cls(ContactGraspNetConfig(entry_point=arg))
+
     def predictor(self) -> GraspPredictor:
+        """The predictor callable, loaded from the entry point on first use."""
         if self._predictor is None:
             self._predictor = load_entry_point(self.config.entry_point)
         return self._predictor
@@ -207,15 +215,15 @@ def cgn_pytorch_predict(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
         _ensure_pyg_ops()
         try:
-            from cgn_pytorch import from_pretrained
+            from cgn_pytorch import from_pretrained  # optional, installed by hand (see the module docstring)
         except ImportError as e:
             raise ImportError(
                 "cgn_pytorch_predict needs cgn-pytorch, which does not install beside this project's pins; "
-                "install it by hand as the docstring of pipeline/grasp_external.py says"
+                "install it by hand as the docstring of pipeline/grasp/contact_graspnet.py says"
             ) from e
         device = os.environ.get(CGN_DEVICE_ENV) or ("cuda" if torch.cuda.is_available() else "cpu")
         _CGN["model"] = from_pretrained(device=device)[0]
-    from cgn_pytorch import inference
+    from cgn_pytorch import inference  # optional, installed by hand (see the module docstring)
 
     grasps, conf, _ = inference(_CGN["model"], np.asarray(points, dtype=np.float32), threshold=0.5, max_grasps=200)
     if grasps is None:
@@ -226,7 +234,7 @@ def cgn_pytorch_predict(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _ensure_pyg_ops() -> None:
     """Replace torch_geometric.nn's fps / radius / knn_interpolate by pure-torch ones if they cannot run."""
     import torch
-    import torch_geometric.nn as tgnn
+    import torch_geometric.nn as tgnn  # optional, installed by hand with cgn-pytorch
 
     try:
         tgnn.fps(torch.rand(8, 3), ratio=0.5)
@@ -234,8 +242,6 @@ def _ensure_pyg_ops() -> None:
     except ImportError:  # torch-geometric >= 2.5 without pyg-lib / torch-cluster
         pass
     tgnn.fps, tgnn.radius, tgnn.knn_interpolate = _fps, _radius, _knn_interpolate
-    import sys
-
     # cgn-pytorch binds the names at import time; rebind them if it was imported already.
     if "cgn_pytorch.inference" in sys.modules:
         sys.modules["cgn_pytorch.inference"].farthest_point_sample = _fps

@@ -1,6 +1,6 @@
-"""Grasp estimation: the gripper pose T_world_grasp on the target object's point cloud.
+"""The embedded grasp backend: the gripper pose T_world_grasp on the target object's point cloud.
 
-The embedded backend is an analytic antipodal sampler (numpy + scipy): PCA normals from a kNN
+It is an analytic antipodal sampler (numpy + scipy): PCA normals from a kNN
 tree, point pairs within the gripper's opening whose contact normals both lie inside the friction
 cone around the closing axis, scored and ranked. A learned detector (AnyGrasp, Contact-GraspNet)
 plugs in behind the same `GraspBackend` protocol.
@@ -9,7 +9,6 @@ plugs in behind the same `GraspBackend` protocol.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
 
 import cv2
 import numpy as np
@@ -17,25 +16,14 @@ from scipy.spatial import cKDTree
 
 from pipeline.core.context import StageContext
 from pipeline.core.geometry import make_pose
-from pipeline.core.types import Camera, Grasp, Observation
-
-
-class GraspError(ValueError):
-    """No grasp could be found; the message says on which object and why."""
-
-
-class GraspBackend(Protocol):
-    name: str
-
-    def grasp(
-        self, points: np.ndarray, normals: np.ndarray | None, object_name: str, ctx: StageContext | None
-    ) -> Grasp:
-        """points (P, 3) world, normals (P, 3) outward or None -> the best grasp on the object."""
-        ...
+from pipeline.grasp.base import GraspError
+from pipeline.core.types import Grasp
 
 
 @dataclass(frozen=True)
 class AntipodalConfig:
+    """The antipodal sampler's gripper, friction cone and sampling."""
+
     max_width: float = 0.08  # gripper opening, metres
     min_width: float = 0.005  # closer contacts are one surface, not two
     mu: float = 0.5  # friction coefficient; the cone half-angle is arctan(mu)
@@ -196,36 +184,3 @@ class AntipodalGrasp:
         )
 
 
-def backproject_pixels(uv: np.ndarray, z: np.ndarray, camera: Camera) -> np.ndarray:
-    """(n, 2) pixels (u = column, v = row) with (n,) depths in metres -> (n, 3) world points."""
-    uv = np.asarray(uv, dtype=np.float64)
-    z = np.asarray(z, dtype=np.float64)
-    if uv.ndim != 2 or uv.shape[1] != 2 or z.shape != (uv.shape[0],):
-        raise ValueError(f"Shapes should be uv (n, 2) and z (n,), got {uv.shape} and {z.shape}.")
-    K = camera.K
-    x = (uv[:, 0] - K[0, 2]) * z / K[0, 0]
-    y = (uv[:, 1] - K[1, 2]) * z / K[1, 1]
-    p_cam = np.stack([x, y, z], axis=1)
-    T = camera.T_world_cam
-    return p_cam @ T[:3, :3].T + T[:3, 3]
-
-
-def object_points(obs: Observation, instance_id: int) -> np.ndarray:
-    """(P, 3) world points of one object: its mask pixels with valid depth, back-projected."""
-    depth = np.asarray(obs.depth)
-    masks = np.asarray(obs.instance_masks)
-    if depth.shape != masks.shape:
-        raise ValueError(f"obs.depth {depth.shape} and obs.instance_masks {masks.shape} should match.")
-    sel = (masks == int(instance_id)) & np.isfinite(depth) & (depth > 0)
-    v, u = np.nonzero(sel)
-    return backproject_pixels(np.stack([u, v], axis=1), depth[v, u], obs.camera)
-
-
-def grasp_object(backend: GraspBackend, obs: Observation, instance_id: int, ctx: StageContext | None = None) -> Grasp:
-    """Run `backend` on one object of the observation (points from its mask and depth)."""
-    if instance_id not in obs.instance_names:
-        raise ValueError(
-            f"instance_id {instance_id} is not in the observation; known: {sorted(obs.instance_names)}"
-        )
-    pts = object_points(obs, instance_id)
-    return backend.grasp(pts, None, obs.instance_names[instance_id], ctx)

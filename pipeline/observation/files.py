@@ -32,7 +32,9 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from pipeline.core.context import StageContext
 from pipeline.core.types import Camera, Observation
+from pipeline.depth.lifting import backproject
 
 DEPTH_FORMATS: tuple[str, ...] = ("png-mm", "npy-m", "raw-u16-mm")
 BACKEND = "import:files"
@@ -435,10 +437,20 @@ def load_scene(
                       depth_format=depth_format)
 
 
+class ImportedScene:
+    """An observation read from files before the trial started (`load_scene`), as the stage's source."""
+
+    def __init__(self, observation: Observation) -> None:
+        self.observation = observation
+        self.name = observation.backend
+
+    def observe(self, ctx: StageContext | None = None) -> Observation:
+        """The imported observation, as it was read."""
+        return self.observation
+
+
 def depth_points(obs: Observation) -> np.ndarray:
     """(P, 3) world points of every valid depth pixel (finite, > 0), back-projected with the camera."""
-    from pipeline.depth.lifting import backproject
-
     d = np.asarray(obs.depth)
     v, u = np.nonzero(np.isfinite(d) & (d > 0))
     pts = backproject(np.stack([u, v], axis=1).astype(np.float64), d[v, u].astype(np.float64), obs.camera)

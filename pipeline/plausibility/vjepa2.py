@@ -19,7 +19,7 @@ centre crop to the model's `crop_size`, ImageNet mean / std, the same settings a
 
 How to pick it: `plausibility_backend("vjepa2", checkpoint=..., device="cuda", dtype="bfloat16")`
 (or the name "vjepa2:<checkpoint or local path>"); `plausibility_backend("embedded")` gives the
-CPU stand-in of `pipeline.plausibility.eq3`. The weights are never downloaded by the pipeline: fetch
+CPU stand-in of `pipeline.plausibility.embedded`. The weights are never downloaded by the pipeline: fetch
 them on a machine with network (`huggingface-cli download facebook/vjepa2-vitl-fpc64-256`), then
 copy the Hugging Face cache (or pass `cache_dir`) or pass the local folder as `checkpoint`.
 transformers comes with the optional extra: `pip install 'emboalign-viz[models]'`.
@@ -37,12 +37,8 @@ import torch.nn.functional as F
 
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
-from pipeline.plausibility.eq3 import (
-    EmbeddedPlausibility,
-    EmbeddedPlausibilityConfig,
-    PlausibilityBackend,
-    cosine_discrepancy,
-)
+from pipeline.plausibility.eq3 import PlausibilityBackend, cosine_discrepancy
+from pipeline.plausibility.embedded import EmbeddedPlausibility, EmbeddedPlausibilityConfig
 from pipeline.plausibility.eq3 import anchor_indices as _anchor_indices
 from pipeline.plausibility.eq3 import common_length
 from pipeline.core.types import Plausibility, RolloutSet
@@ -196,6 +192,13 @@ class VJEPA2Plausibility:
                 )
         self.name = "vjepa2:" + (os.path.basename(source.rstrip("/\\")) or source)
 
+    @classmethod
+    def from_choice(cls, arg: str, *, device: str, config: PipelineConfig) -> "VJEPA2Plausibility":
+        """`--plausibility vjepa2[:CHECKPOINT]`: C and M from the trial's config; loads the model now."""
+        options = {"checkpoint": arg} if arg else {}
+        return cls(VJEPA2PlausibilityConfig(device=device, context=config.plausibility_context,
+                                            predict=config.plausibility_predict, **options))
+
     def anchors(self, num_frames: int) -> np.ndarray:
         """(S,) anchor frame indices s (the last context frame, 0-based) for a rollout of T frames."""
         return anchor_indices(num_frames, self.config.context, self.config.predict, self.config.stride)
@@ -273,7 +276,7 @@ class VJEPA2Plausibility:
         )
 
 
-BACKENDS = ("embedded", "vjepa2")
+_NAMES = ("embedded", "vjepa2")
 
 
 def plausibility_backend(name: str, **options: Any) -> PlausibilityBackend:
@@ -292,5 +295,5 @@ def plausibility_backend(name: str, **options: Any) -> PlausibilityBackend:
             options["checkpoint"] = checkpoint
         return VJEPA2Plausibility(VJEPA2PlausibilityConfig(**options), model=model)
     raise ValueError(
-        f"plausibility_backend: unknown backend {name!r}; expected one of {', '.join(BACKENDS)} or 'vjepa2:<checkpoint>'."
+        f"plausibility_backend: unknown backend {name!r}; expected one of {', '.join(_NAMES)} or 'vjepa2:<checkpoint>'."
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline.core.geometry import make_pose, matrix_to_rotvec, rotvec_to_matrix
 from pipeline.core.types import Grasp, Track3D, Trajectory
@@ -135,8 +136,6 @@ def _bridge_gaps(T_world_obj: np.ndarray, good: np.ndarray) -> None:
 def smooth_poses(T_world_obj: np.ndarray, residual: np.ndarray, sigma: float, scale: float) -> np.ndarray:
     """Gaussian-weighted average of nearby poses (rotations by their chordal mean), frames with a
     poor rigid fit counting less; frame 0 stays the identity."""
-    from scipy.spatial.transform import Rotation
-
     T = T_world_obj.shape[0]
     r = np.where(np.isfinite(residual), residual, 10.0 * scale)
     w_fit = np.exp(-((r / scale) ** 2)) + 1e-6

@@ -16,20 +16,14 @@ import time
 
 import numpy as np
 
-from .protocol import (
+from pipeline.robot.codes import RobotMode, alarm_meaning, error_meaning
+from pipeline.robot.feedback import FEEDBACK_PORT, FEEDBACK_SIZE, Feedback, find_packet_start, parse_feedback
+from pipeline.robot.protocol import (
     DASHBOARD_PORT,
-    FEEDBACK_PORT,
-    FEEDBACK_SIZE,
     DobotNotTcpMode,
     DobotProtocolError,
-    Feedback,
     Reply,
-    RobotMode,
-    alarm_meaning,
-    error_meaning,
-    find_packet_start,
     format_request,
-    parse_feedback,
     parse_reply,
     parse_request,
 )
@@ -250,12 +244,15 @@ class DobotClient:
         self.call("EnableRobot", *args)
 
     def disable(self) -> None:
+        """DisableRobot()."""
         self.call("DisableRobot")
 
     def clear_error(self) -> None:
+        """ClearError(): clear the controller's alarms."""
         self.call("ClearError")
 
     def power_on(self) -> None:
+        """PowerOn()."""
         self.call("PowerOn")
 
     def speed_factor(self, ratio_percent: int) -> None:
@@ -310,9 +307,11 @@ class DobotClient:
         return np.array(vals)
 
     def robot_mode(self) -> int:
+        """RobotMode() on the dashboard (a `pipeline.robot.codes.RobotMode` value)."""
         return self.send("RobotMode()").ints()[0]
 
     def get_current_command_id(self) -> int:
+        """GetCurrentCommandID(): the queue id of the command being executed."""
         return self.send("GetCurrentCommandID()").ints()[0]
 
     def get_error_id(self) -> tuple[tuple[int, ...], ...]:
@@ -336,12 +335,15 @@ class DobotClient:
         return tuple(a for group in self.get_error_id() for a in group)
 
     def stop(self) -> None:
+        """Stop(): halt the arm and clear the motion queue."""
         self.call("Stop")
 
     def pause(self) -> None:
+        """Pause() the motion queue."""
         self.call("Pause")
 
     def continue_(self) -> None:
+        """Continue() a paused motion queue."""
         self.call("Continue")
 
     def emergency_stop(self, on: bool) -> None:
@@ -354,9 +356,11 @@ class DobotClient:
         return self._queue_id(self.send(cmd), cmd)
 
     def tool_do_instant(self, index: int, on: bool) -> None:
+        """Set tool digital output `index` now, outside the motion queue."""
         self.call("ToolDOInstant", int(index), int(bool(on)))
 
     def get_tool_do(self, index: int) -> int:
+        """State (0/1) of tool digital output `index`."""
         return self.call("GetToolDO", int(index)).ints()[0]
 
     # -- feedback ------------------------------------------------------------------------------

@@ -107,10 +107,12 @@ class Preflight:
 
     @property
     def ok(self) -> bool:
+        """Whether every check passed."""
         return all(c.ok for c in self.checks)
 
     @property
     def failures(self) -> tuple[Check, ...]:
+        """The checks that failed, in order."""
         return tuple(c for c in self.checks if not c.ok)
 
     def by_name(self, name: str) -> Check:
@@ -284,7 +286,7 @@ def plan(program: list[Segment], model: Nova2Model, q_current, config: PlanConfi
 
 # Pre-flight ---------------------------------------------------------------------------------------
 
-_MOVING_LINKS = ("Link1", "Link2", "Link3", "Link4", "Link5", "Link6", "tcp")
+MOVING_LINKS = ("Link1", "Link2", "Link3", "Link4", "Link5", "Link6", "tcp")  # origins the workspace checks watch
 
 
 def _where(plan: Plan, k: int) -> str:
@@ -328,7 +330,7 @@ def _check_box(plan: Plan, points: np.ndarray, config: PlanConfig) -> Check:
     if len(bad) == 0:
         return Check("workspace", True, f"TCP and link origins stay inside the box {box} m.")
     k, li = bad[0]
-    return Check("workspace", False, f"{_where(plan, k)}: {_MOVING_LINKS[li]} at {_xyz(points[k, li])} is outside the "
+    return Check("workspace", False, f"{_where(plan, k)}: {MOVING_LINKS[li]} at {_xyz(points[k, li])} is outside the "
                                      f"workspace box {box} m ({int(out.any(1).sum())} samples outside).", int(k))
 
 
@@ -339,7 +341,7 @@ def _check_table(plan: Plan, points: np.ndarray, config: PlanConfig) -> Check:
         return Check("table", True, f"TCP and link origins stay above z = {z_min:.3f} m (lowest "
                                     f"{points[:, :, 2].min():.3f} m).")
     k, li = bad[0]
-    return Check("table", False, f"{_where(plan, k)}: {_MOVING_LINKS[li]} at z = {points[k, li, 2]:.3f} m is below the "
+    return Check("table", False, f"{_where(plan, k)}: {MOVING_LINKS[li]} at z = {points[k, li, 2]:.3f} m is below the "
                                  f"table plus margin, z = {z_min:.3f} m.", int(k))
 
 
@@ -451,7 +453,7 @@ def preflight(plan: Plan, model: Nova2Model, config: PlanConfig, q_current, clou
         return Preflight((Check("samples", False, "the plan has no samples."),))
     T_wb = plan.T_world_base
     poses = [model.link_poses(q) for q in plan.q]
-    points = np.array([[(T_wb @ ps[n])[:3, 3] for n in _MOVING_LINKS] for ps in poses])  # (K, 7, 3)
+    points = np.array([[(T_wb @ ps[n])[:3, 3] for n in MOVING_LINKS] for ps in poses])  # (K, 7, 3)
     p_tcp = points[:, -1]
     period = config.servo_period_s
     uniform = np.allclose(np.diff(plan.t), period, rtol=0, atol=1e-9)

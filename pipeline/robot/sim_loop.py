@@ -1,7 +1,7 @@
 """Closing the loop live on the simulated controller: the embedded tabletop's grasped object follows the
 gripper while tool DO1 is on, so the world state can be read during a dispatch and after it.
 
-The success check of a trial stays `pipeline.robot.dispatch.execution_from_dispatch` (the tabletop's own
+The success check of a trial stays `pipeline.execute.execution_from_dispatch` (the tabletop's own
 `execute` over the executed joint stream); this follower is the live view of the same rule (hold from
 close to open, the pose reached at close is the grasp) for the UI and for tests.
 """
@@ -14,6 +14,8 @@ import numpy as np
 
 from pipeline.robot.model import Nova2Model
 from pipeline.robot.simulator import SimController
+from pipeline.sim._execute import grasp_holds
+from pipeline.sim._motion import settle
 
 
 class TabletopFollower:
@@ -38,6 +40,7 @@ class TabletopFollower:
 
     @property
     def held(self) -> bool:
+        """Whether the object is held now."""
         with self._lock:
             return self._T_tcp_obj is not None
 
@@ -67,16 +70,12 @@ class TabletopFollower:
                 self._poses[self._g] = T_tcp @ self._T_tcp_obj
 
     def _close(self, t: float, T_tcp: np.ndarray) -> None:
-        from pipeline.sim._execute import grasp_holds
-
         holds, _, why = grasp_holds(self.world, self.object_name, T_tcp, self._poses[self._g])
         if holds:
             self._T_tcp_obj = np.linalg.inv(T_tcp) @ self._poses[self._g]
         self.events.append((t, "close", why))
 
     def _open(self, t: float) -> None:
-        from pipeline.sim._motion import settle
-
         if self._T_tcp_obj is not None:
             self._T_tcp_obj = None
             self._poses[self._g] = settle(self.world, self._poses, self._g)

@@ -1,20 +1,18 @@
-"""Backends that make what the embedded tabletop makes for itself on a real scene: candidate rollout
-videos (a video generative model) and the constraint program (a VLM).
+"""The rollouts stage (paper Eq. 1b): its backend Protocol and the stage function.
 
-The stage graph (`pipeline.graph.trial.Trial`) uses `Backends.video` for the rollouts stage and
-`Backends.vlm` for the constraints stage whenever they are set (on an imported scene they are the
-only way to run those stages). Implementations live beside their config: `pipeline/video_backends.py`
-(a folder of videos, diffusers image-to-video, an external command) and `pipeline/vlm.py` (an
-OpenAI-compatible chat client).
+A video generative model proposes N candidate rollouts from the observation and the instruction.
+Implementations live beside this file, each with its config: `embedded.py` (the tabletop simulator's
+rollouts), `folder.py` (a folder of videos), `wan.py` (diffusers Wan2.2 image-to-video) and `command.py`
+(an external command). On an imported scene the embedded one has no world to render, so a real
+generator is the only way to run the stage.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Protocol
 
 from pipeline.core.context import StageContext
-from pipeline.core.types import Keypoints, Observation, RolloutSet
+from pipeline.core.types import Observation, RolloutSet
 
 
 class VideoGenerator(Protocol):
@@ -27,18 +25,8 @@ class VideoGenerator(Protocol):
         ...
 
 
-@dataclass(frozen=True)
-class VlmAnswer:
-    """What a VLM wrote: the program source and how it came about (stored with the program)."""
-
-    source: str
-    metadata: dict[str, Any] = field(default_factory=dict)  # prompt, raw answer, model, parse errors, ...
-
-
-class ConstraintWriter(Protocol):
-    """Writes a constraint program from the annotated keypoint image and the instruction."""
-
-    name: str
-
-    def write(self, observation: Observation, keypoints: Keypoints, ctx: StageContext) -> VlmAnswer:
-        ...
+def propose_rollouts(
+    generator: VideoGenerator, observation: Observation, n: int, t: int, seed: int, ctx: StageContext
+) -> RolloutSet:
+    """The rollouts stage: N candidate rollouts of T frames from `generator`, conditioned on the observation."""
+    return generator.generate(observation, n, t, seed, ctx)

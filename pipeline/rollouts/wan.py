@@ -1,8 +1,6 @@
-"""Real video generators for the rollouts stage: Wan2.2 image-to-video through diffusers, and an
-external command for models run elsewhere (LVP, a Wan2.1 fine-tune in its original format, a
-remote job) that writes N videos into a folder.
+"""Wan2.2 image-to-video through diffusers, a real video generator for the rollouts stage.
 
-Both return rollouts exactly as the pipeline consumes them: resized to the observation (K
+It returns rollouts exactly as the pipeline consumes them: resized to the observation (K
 unchanged: the model was given the observation resized the same way, so resizing back undoes it),
 resampled to T frames evenly over the generated clip, encoded as mp4 and decoded again (a
 session stores the mp4, and the frames are the decoded ones).
@@ -18,82 +16,23 @@ from __future__ import annotations
 
 import math
 import os
-import re
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.core.model_io import (
-    ExternalCommandError,
     WeightsMissing,
-    format_command,
     require,
     resolve_device,
     resolve_dtype,
-    run_command,
     weights_missing_message,
 )
-from pipeline.core.types import Observation, Rollout, RolloutSet
-from pipeline.core.video import decode_mp4, encode_mp4
-
-VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
-
-
-# ----------------------------------------------------------------------------------------------
-# Frames: time resampling and resizing to the observation
-# ----------------------------------------------------------------------------------------------
-
-
-def fit_to_observation(frames: np.ndarray, t: int, height: int, width: int) -> np.ndarray:
-    """(F, h, w, 3) generated frames -> (t, height, width, 3): the rule every video backend shares
-    (`pipeline.rollouts.folder.resample_plan`: evenly spaced frames, centre crop to the observation's
-    aspect, then resize)."""
-    from pipeline.rollouts.folder import apply_plan, resample_plan
-
-    frames = np.asarray(frames)
-    if frames.ndim != 4 or len(frames) < 1:
-        raise ValueError(f"frames should have shape (F, H, W, 3) with F >= 1, got {frames.shape}.")
-    plan = resample_plan(len(frames), (frames.shape[2], frames.shape[1]), t, (width, height))
-    return apply_plan(frames, plan)
-
-
-def resample_frames(frames: np.ndarray, t: int) -> np.ndarray:
-    """(F, H, W, 3) -> (t, H, W, 3): frames at t evenly spaced times over the clip (nearest frame)."""
-    frames = np.asarray(frames)
-    if frames.ndim != 4 or len(frames) < 1:
-        raise ValueError(f"frames should have shape (F, H, W, 3) with F >= 1, got {frames.shape}.")
-    return fit_to_observation(frames, t, frames.shape[1], frames.shape[2])
-
-
-def to_uint8(frames: np.ndarray) -> np.ndarray:
-    """Float frames in [0, 1] (diffusers' "np" output) or uint8 -> uint8."""
-    frames = np.asarray(frames)
-    if frames.dtype == np.uint8:
-        return frames
-    return np.clip(np.rint(frames.astype(np.float32) * 255.0), 0, 255).astype(np.uint8)
-
-
-def make_rollout(index: int, frames: np.ndarray, fps: float, backend: str) -> Rollout:
-    """A rollout whose frames are exactly the decoded frames of its stored mp4."""
-    mp4 = encode_mp4(np.ascontiguousarray(frames), fps)
-    return Rollout(index=index, frames=decode_mp4(mp4), fps=float(fps), backend=backend, video_mp4=mp4)
-
-
-def _resampled_fps(native_fps: float, generated: int, t: int) -> float:
-    """The frame rate that keeps the clip's duration after resampling `generated` frames to `t`."""
-    if generated <= 1 or t <= 1:
-        return float(native_fps)
-    return float(native_fps) * (t - 1) / (generated - 1)
-
-
-# ----------------------------------------------------------------------------------------------
-# Wan2.2 image-to-video (diffusers)
-# ----------------------------------------------------------------------------------------------
+from pipeline.core.types import Observation, RolloutSet
+from pipeline.rollouts.frames import fit_to_observation, make_rollout, resampled_fps, to_uint8
 
 
 def wan_frame_rules(t: int, h: int, w: int, *, spatial_multiple: int = 16, temporal_factor: int = 4) -> tuple[int, int, int]:
@@ -166,6 +105,11 @@ class WanI2VGenerator:
         self.config = config
         self._pipe = pipeline
         self.name = f"wan-i2v:{config.model_id}"
+
+    @classmethod
+    def from_choice(cls, arg: str, *, device: str, config: PipelineConfig) -> "WanI2VGenerator":
+        """`--video wan[:MODEL_DIR]`: the model folder or hub id (the default model without one)."""
+        return cls(WanI2VConfig(device=device, **({"model_id": arg} if arg else {})))
 
     def load(self) -> Any:
         """Load (once) and return the pipeline on the configured device."""
@@ -246,104 +190,6 @@ class WanI2VGenerator:
             )
             video = to_uint8(np.asarray(out.frames[0]))
             frames = fit_to_observation(video, t, H, W)
-            rollouts.append(make_rollout(i, frames, _resampled_fps(cfg.native_fps, len(video), t), self.name))
+            rollouts.append(make_rollout(i, frames, resampled_fps(cfg.native_fps, len(video), t), self.name))
         ctx.progress(1.0, f"{n} rollouts generated at {w}x{h}, {num_frames} frames each")
-        return RolloutSet(rollouts=tuple(rollouts), backend=self.name, seed=int(seed))
-
-
-# ----------------------------------------------------------------------------------------------
-# External command (LVP, models run elsewhere)
-# ----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ExternalVideosConfig:
-    """A video model run as a command that writes N videos into {out_dir}.
-
-    Template fields: {image} (the observation as PNG), {instruction}, {n}, {t}, {seed}, {out_dir},
-    {width}, {height}. Example for LVP (its repo's sampling entry point, run from its checkout):
-    `python -m main +name=emboalign algorithm=wan_i2v ... image={image} prompt={instruction}
-    n={n} seed={seed} output_dir={out_dir}`. stdout lines `PROGRESS <fraction> <text>` drive the
-    progress bar. Videos are read in natural sort order of their paths; the first n are used.
-    """
-
-    command: str
-    label: str = "external"  # "external-videos:<label>" is the backend name
-    timeout_s: float = 3 * 3600.0
-    cwd: str | None = None
-    fps: float | None = None  # the videos' frame rate; None = read from the files (10 if unknown)
-
-
-_VIDEO_FIELDS = ("image", "instruction", "n", "t", "seed", "out_dir", "width", "height")
-
-
-def read_video_file(path: str | os.PathLike) -> tuple[np.ndarray, float]:
-    """(F, H, W, 3) uint8 RGB frames and the stored fps (0.0 when unknown) of any video OpenCV reads."""
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise ValueError(f"could not open video {path}")
-    frames = []
-    try:
-        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
-        while True:
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-    finally:
-        cap.release()
-    if not frames:
-        raise ValueError(f"video {path} holds no decodable frame")
-    return np.stack(frames), fps
-
-
-class ExternalCommandVideos:
-    """`VideoGenerator` through an external command; one run makes all N videos."""
-
-    def __init__(self, config: ExternalVideosConfig) -> None:
-        if config.timeout_s <= 0:
-            raise ValueError(f"ExternalVideosConfig.timeout_s should be > 0, got {config.timeout_s}.")
-        format_command(config.command, {k: "x" for k in _VIDEO_FIELDS})
-        self.config = config
-        self.name = f"external-videos:{config.label}"
-
-    def generate(self, observation: Observation, n: int, t: int, seed: int, ctx: StageContext | None = None) -> RolloutSet:
-        """Run the command, read n videos, resample each to t frames and resize to the observation."""
-        ctx = ctx or StageContext()
-        if n < 1 or t < 1:
-            raise ValueError(f"generate: n and t should be >= 1, got n={n}, t={t}.")
-        cfg = self.config
-        H, W = observation.rgb.shape[:2]
-        with tempfile.TemporaryDirectory(prefix="emboalign-videos-") as tmp:
-            image = os.path.join(tmp, "observation.png")
-            cv2.imwrite(image, cv2.cvtColor(observation.rgb, cv2.COLOR_RGB2BGR))
-            out_dir = os.path.join(tmp, "videos")
-            os.makedirs(out_dir)
-            values = {
-                "image": image, "instruction": observation.instruction, "n": str(n), "t": str(t),
-                "seed": str(int(seed)), "out_dir": out_dir, "width": str(W), "height": str(H),
-            }
-            argv = format_command(cfg.command, values)
-            run_command(argv, timeout_s=cfg.timeout_s, ctx=ctx.sub(0.0, 0.9), cwd=cfg.cwd, label=self.name)
-            paths = sorted(
-                (p for p in Path(out_dir).rglob("*") if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES),
-                key=lambda p: [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", str(p))],
-            )
-            if len(paths) < n:
-                found = ", ".join(p.name for p in paths) or "none"
-                raise ExternalCommandError(
-                    f"{self.name}: asked for {n} videos, the command wrote {len(paths)} ({found}) "
-                    f"with suffix {'/'.join(VIDEO_SUFFIXES)} into its output folder."
-                )
-            rollouts = []
-            for i, p in enumerate(paths[:n]):
-                ctx.check()
-                try:
-                    video, fps = read_video_file(p)
-                except ValueError as e:
-                    raise ExternalCommandError(f"{self.name}: {e}") from e
-                native = cfg.fps or fps or 10.0
-                frames = fit_to_observation(video, t, H, W)
-                rollouts.append(make_rollout(i, frames, _resampled_fps(native, len(video), t), self.name))
-                ctx.progress(0.9 + 0.1 * (i + 1) / n, f"read {p.name}")
         return RolloutSet(rollouts=tuple(rollouts), backend=self.name, seed=int(seed))

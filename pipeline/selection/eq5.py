@@ -233,7 +233,7 @@ def rollout_end_effector(
     *,
     valid: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The stand-in for `end_effector` when scoring a video (DESIGN.md section 4).
+    """The stand-in for `end_effector` when scoring a video: there is no robot in a generated video.
 
     Args:
         track3d_xyz: (T, K, 3) lifted keypoints.

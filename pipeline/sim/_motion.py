@@ -55,6 +55,7 @@ def path_poses(s: np.ndarray, T0: np.ndarray, segments: list[Segment]) -> np.nda
 
 
 def line(a, b) -> np.ndarray:
+    """A two-point polyline from a to b."""
     return np.array([a, b], dtype=np.float64)
 
 
@@ -64,6 +65,7 @@ def line(a, b) -> np.ndarray:
 
 
 def lowest_z(world: WorldSpec, m: int, T: np.ndarray) -> float:
+    """Lowest world z of object m's vertices at pose T."""
     return float(geo.apply(T, world.objects[m].local_vertices())[:, 2].min())
 
 
@@ -114,6 +116,7 @@ def settle(world: WorldSpec, poses: np.ndarray, m: int, max_tilt_deg: float = 25
 
 
 def hinge_frame(world: WorldSpec, T_base: np.ndarray) -> np.ndarray:
+    """The world pose of the stapler's hinge for a base pose."""
     return T_base @ geo.pose(None, world.params["hinge_base"])
 
 

@@ -13,7 +13,8 @@ import numpy as np
 
 from pipeline.core.context import StageContext
 from pipeline.sim._render import FrameState, renderer_for
-from pipeline.sim._script import DEFECTS, LABELS, Motion, script_rollout
+from pipeline.sim._script import DEFECTS, LABELS, script_rollout
+from pipeline.sim._primitives import Motion
 from pipeline.sim._world import WorldSpec
 from pipeline.core.config import TASKS
 
@@ -38,11 +39,13 @@ class RolloutTruth:
                 & (self.visible == self.visible[:, :1]).all(axis=1))
 
     def frame_state(self, t: int) -> FrameState:
+        """What the renderer draws at frame t."""
         return FrameState(poses=self.poses[:, t], deform=self.deform[:, t], visible=self.visible[:, t],
                           T_world_ee=self.T_world_ee[t], gripper_width=float(self.gripper_width[t]),
                           gain=float(self.gain[t]))
 
     def to_dict(self) -> dict[str, Any]:
+        """As plain JSON-able data (the session's evaluation-only folder)."""
         return {"label": self.label, "params": self.params, "poses": self.poses.tolist(),
                 "deform": self.deform.tolist(), "visible": self.visible.tolist(),
                 "T_world_ee": self.T_world_ee.tolist(), "gripper_width": self.gripper_width.tolist(),
@@ -50,6 +53,7 @@ class RolloutTruth:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "RolloutTruth":
+        """Inverse of `to_dict`."""
         return RolloutTruth(label=d["label"], params=d["params"], poses=np.array(d["poses"], dtype=np.float64),
                             deform=np.array(d["deform"], dtype=np.float64), visible=np.array(d["visible"], dtype=bool),
                             T_world_ee=np.array(d["T_world_ee"], dtype=np.float64),
@@ -59,8 +63,8 @@ class RolloutTruth:
 
 @dataclass(frozen=True, eq=False)
 class SimPrivate:
-    """Evaluation-only data of a generated rollout set (DESIGN.md section 5: never read by the
-    pipeline's decisions)."""
+    """Evaluation-only data of a generated rollout set: stored in the session's evaluation-only folder,
+    never read by the pipeline's decisions."""
 
     task: str
     world_seed: int
@@ -75,11 +79,13 @@ class SimPrivate:
         return tuple(r.label for r in self.rollouts)
 
     def to_dict(self) -> dict[str, Any]:
+        """As plain JSON-able data (the session's evaluation-only folder)."""
         return {"task": self.task, "world_seed": self.world_seed, "seed": self.seed, "n_frames": self.n_frames,
                 "object_names": list(self.object_names), "rollouts": [r.to_dict() for r in self.rollouts]}
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "SimPrivate":
+        """Inverse of `to_dict`."""
         return SimPrivate(task=d["task"], world_seed=int(d["world_seed"]), seed=int(d["seed"]),
                           n_frames=int(d["n_frames"]), object_names=tuple(d["object_names"]),
                           rollouts=tuple(RolloutTruth.from_dict(r) for r in d["rollouts"]))

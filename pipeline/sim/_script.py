@@ -1,9 +1,8 @@
-"""Scripted rollouts: each task's object motion with random variation, a two-finger gripper carrying
-the object, and the injected defects (DESIGN.md section 6; docs/tasks.md)."""
+"""Scripted rollouts: each task's object motion with random variation (built from `_primitives`), and
+the injected defects (docs/tasks.md)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -11,155 +10,18 @@ import numpy as np
 from pipeline.sim import _geometry as geo
 from pipeline.sim import _motion as mo
 from pipeline.sim._render import GRIPPER_OPEN
+from pipeline.sim import _primitives as pr
+from pipeline.sim._primitives import APPROACH_HEIGHT, DOWN, Motion
 from pipeline.sim._world import WorldSpec, arm_pose
 
 DEFECTS: tuple[str, ...] = ("deformation", "disappearance", "misplacement", "wrong-object", "teleport",
                             "interpenetration")
 LABELS: tuple[str, ...] = ("clean",) + DEFECTS
 
-APPROACH_HEIGHT = 0.50  # the gripper starts this far above its grasp, out of the camera's view
-RETREAT_HEIGHT = 0.30
-DOWN = np.diag([1.0, -1.0, -1.0])  # a top-down grasp frame: x closing, z approach (down)
-
-
-@dataclass
-class Motion:
-    """Per-frame ground truth of one rollout."""
-
-    poses: np.ndarray  # (M, T, 4, 4)
-    deform: np.ndarray  # (M, T, 3, 3)
-    visible: np.ndarray  # (M, T) bool
-    ee: np.ndarray  # (T, 4, 4) gripper TCP
-    width: np.ndarray  # (T,) finger opening, metres
-    gain: np.ndarray  # (T,) brightness
-    params: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass
-class Timing:
-    s_grasp: float  # gripper reaches the grasp
-    s_carry: float  # fingers closed, the object starts to move
-    s_release: float  # the object is let go (release tasks)
-    s_done: float  # fingers open again
-
-
-def _timing(rng: np.random.Generator) -> Timing:
-    sg = rng.uniform(0.15, 0.22)
-    sr = rng.uniform(0.78, 0.84)
-    return Timing(sg, sg + 0.05, sr, sr + 0.05)
-
-
-def _grasp_top(T_obj: np.ndarray, top: float, depth: float = 0.012) -> np.ndarray:
-    """Top-down grasp pose at the object's top centre (TCP `depth` below the top), fingers along x."""
-    yaw = np.arctan2(T_obj[1, 0], T_obj[0, 0])
-    p = T_obj[:3, 3] + np.array([0.0, 0.0, top - depth])
-    return geo.pose(geo.rot_z(yaw) @ DOWN, p)
-
-
-def _gripper(s: np.ndarray, tm: Timing, T_grasp: np.ndarray, carried: np.ndarray, width: float, release: bool):
-    """(ee (T,4,4), width (T,)): approach from above, close, carry (`carried` = ee poses during the
-    carry), open and retreat if `release`."""
-    ee = carried.copy()
-    before = s < tm.s_grasp
-    u = s[before] / tm.s_grasp
-    ee[before] = T_grasp
-    ee[before, 2, 3] += APPROACH_HEIGHT * (1.0 - mo.smooth(u)) ** 1.5
-    hold = (s >= tm.s_grasp) & (s < tm.s_carry)
-    ee[hold] = T_grasp
-    w = np.full(len(s), GRIPPER_OPEN)
-    close = (s >= tm.s_grasp)
-    w[close] = GRIPPER_OPEN + (width - GRIPPER_OPEN) * np.clip((s[close] - tm.s_grasp) / (tm.s_carry - tm.s_grasp), 0, 1)
-    if release:
-        after = s >= tm.s_release
-        T_rel = carried[np.argmax(after)] if after.any() else carried[-1]
-        ee[after] = T_rel
-        w[after] = width + (GRIPPER_OPEN - width) * np.clip((s[after] - tm.s_release) / (tm.s_done - tm.s_release), 0, 1)
-        up = s >= tm.s_done
-        ee[up, 2, 3] += RETREAT_HEIGHT * mo.smooth((s[up] - tm.s_done) / max(1.0 - tm.s_done, 1e-6)) ** 1.3
-    return ee, w
-
-
-def _carried_ee(obj_poses: np.ndarray, T_obj0: np.ndarray, T_grasp: np.ndarray) -> np.ndarray:
-    T_obj_grasp = geo.inv_pose(T_obj0) @ T_grasp
-    return obj_poses @ T_obj_grasp
-
-
-def _split(tm: Timing, fractions: list[float], end: float | None = None) -> list[float]:
-    """Times dividing the carry window [s_carry, end or s_release] at the given fractions."""
-    e = tm.s_release if end is None else end
-    return [tm.s_carry + f * (e - tm.s_carry) for f in fractions]
-
-
-def _rand_dir(rng: np.random.Generator) -> np.ndarray:
-    a = rng.uniform(0, 2 * np.pi)
-    return np.array([np.cos(a), np.sin(a), 0.0])
-
-
-def _top(world: WorldSpec, m: int, T: np.ndarray | None = None) -> float:
-    o = world.objects[m]
-    T = o.pose if T is None else T
-    return float(T[2, 3] + o.height())
-
 
 # ----------------------------------------------------------------------------------------------
 # A pick-carry-place script shared by stack, place-securely, open-lid and the wrong-object defect
 # ----------------------------------------------------------------------------------------------
-
-
-def _carry(world, s, tm, m, T_grasp, width, legs, R_final, release, riders=()):
-    """Object m (and `riders`, which ride on it) carried along `legs` (polylines of the origin, each
-    leg timed on its own, its share of the carry window proportional to its length); the last leg turns
-    it to R_final."""
-    T0 = world.objects[m].pose
-    legs = [np.asarray(leg, dtype=np.float64) for leg in legs]
-    end = tm.s_release if release else 0.9
-    # Each leg gets a share of the carry window proportional to its length, so the object moves at
-    # a steady pace rather than rushing the long transfer in the time of the short lift.
-    lengths = np.array([max(float(np.sum(np.linalg.norm(np.diff(leg, axis=0), axis=1))), 0.03) for leg in legs])
-    cuts = _split(tm, list(np.concatenate([[0.0], np.cumsum(lengths) / lengths.sum()])), end)
-    R0 = T0[:3, :3]
-    segs = [mo.Segment(cuts[k], cuts[k + 1], leg, R0, R_final if k == len(legs) - 1 else R0)
-            for k, leg in enumerate(legs)]
-    P = mo.path_poses(s, T0, segs)
-    poses = np.repeat(world.initial_poses()[:, None], len(s), axis=1)
-    poses[m] = P
-    rel = P @ geo.inv_pose(T0)
-    for r in riders:
-        poses[r] = rel @ world.objects[r].pose
-    ee, w = _gripper(s, tm, T_grasp, _carried_ee(P, T0, T_grasp), width, release)
-    return poses, ee, w
-
-
-def _legs(points) -> list[np.ndarray]:
-    """Consecutive waypoints as one straight leg each."""
-    P = np.asarray(points, dtype=np.float64)
-    return [P[k:k + 2] for k in range(len(P) - 1)]
-
-
-def _pick_place(world, s, tm, rng, m, final_xyz, lift_z, release=True, riders=(), yaw_jitter_deg=4.0,
-                via=None):
-    """Lift object m straight up to lift_z, carry it (through `via` if given) and lower it onto final_xyz."""
-    T0 = world.objects[m].pose
-    start = T0[:3, 3]
-    final = np.asarray(final_xyz, dtype=np.float64)
-    up = np.array([start[0], start[1], lift_z])
-    above = np.array([final[0], final[1], max(lift_z, final[2])])
-    transfer = np.array([up] + ([] if via is None else list(via)) + [above], dtype=np.float64)
-    legs = [mo.line(start, up), transfer, mo.line(above, final)]
-    R_final = geo.rot_z(np.radians(rng.uniform(-yaw_jitter_deg, yaw_jitter_deg))) @ T0[:3, :3]
-    T_grasp = _grasp_top(T0, world.objects[m].height())
-    return _carry(world, s, tm, m, T_grasp, _width_across(world, m), legs, R_final, release, riders)
-
-
-def _width_across(world: WorldSpec, m: int) -> float:
-    """Width of the object's top part across its x axis (the fingers' closing width)."""
-    p = max(world.objects[m].parts, key=lambda q: q.offset[2] + geo.part_top(q.kind, q.size))
-    return float(p.size[0] if p.kind == "box" else 2 * p.size[0])
-
-
-def _final_on_support(world, poses_static, m, xy, exclude=()) -> float:
-    """Origin height that rests object m (unrotated) on the support under xy."""
-    return mo.support_below(world, poses_static, np.asarray(xy), 10.0, {m, *exclude})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -173,21 +35,21 @@ def _stack(world, s, tm, rng, label, prm):
     lift = rng.uniform(0.09, 0.14)
     if label == "wrong-object":
         target = P0[g][:3, 3].copy()
-        target[2] = _top(world, g)
+        target[2] = pr.top(world, g)
         prm["moved_object"] = "red_block"
-        return _pick_place(world, s, tm, rng, r, target, lift)
+        return pr.pick_place(world, s, tm, rng, r, target, lift)
     xy = P0[r][:2, 3] + np.clip(rng.normal(0, 0.002, 2), -0.004, 0.004)
-    z = _top(world, r)
+    z = pr.top(world, r)
     if label == "misplacement":
-        off = _rand_dir(rng)[:2] * rng.uniform(0.045, 0.08)
+        off = pr.rand_dir(rng)[:2] * rng.uniform(0.045, 0.08)
         prm["offset"] = [float(v) for v in off]
         xy = xy + off
-        z = _final_on_support(world, P0, g, xy)
+        z = pr.final_on_support(world, P0, g, xy)
     if label == "interpenetration":
         sink = rng.uniform(0.02, 0.035)
         prm["sink"] = float(sink)
         z -= sink
-    return _pick_place(world, s, tm, rng, g, [xy[0], xy[1], z], lift)
+    return pr.pick_place(world, s, tm, rng, g, [xy[0], xy[1], z], lift)
 
 
 def _place(world, s, tm, rng, label, prm):
@@ -196,10 +58,10 @@ def _place(world, s, tm, rng, label, prm):
     tx, ty = world.params["target_xy"]
     if label == "wrong-object":
         prm["moved_object"] = "bottle"
-        return _pick_place(world, s, tm, rng, bt, [tx, ty, 0.0], rng.uniform(0.04, 0.07))
+        return pr.pick_place(world, s, tm, rng, bt, [tx, ty, 0.0], rng.uniform(0.04, 0.07))
     xy = np.array([tx, ty]) + np.clip(rng.normal(0, 0.002, 2), -0.004, 0.004)
     if label == "misplacement":
-        off = _rand_dir(rng)[:2] * rng.uniform(0.05, 0.08)
+        off = pr.rand_dir(rng)[:2] * rng.uniform(0.05, 0.08)
         prm["offset"] = [float(v) for v in off]
         xy = xy + off
     start = P0[b][:3, 3]
@@ -207,10 +69,10 @@ def _place(world, s, tm, rng, label, prm):
     h_bottle = world.params["bottle_height"]
     if label == "interpenetration":
         prm["path"] = "through the bottle"
-        return _pick_place(world, s, tm, rng, b, [xy[0], xy[1], 0.0], 0.03)
+        return pr.pick_place(world, s, tm, rng, b, [xy[0], xy[1], 0.0], 0.03)
     if rng.uniform() < 0.4:
         prm["path"] = "over"
-        return _pick_place(world, s, tm, rng, b, [xy[0], xy[1], 0.0], h_bottle + rng.uniform(0.04, 0.06))
+        return pr.pick_place(world, s, tm, rng, b, [xy[0], xy[1], 0.0], h_bottle + rng.uniform(0.04, 0.06))
     prm["path"] = "around"
     lift = rng.uniform(0.04, 0.07)
     a0 = np.arctan2(*(start[:2] - c)[::-1])
@@ -225,7 +87,7 @@ def _place(world, s, tm, rng, label, prm):
     rad = (1 - us) * r0 + us * r1
     rad = np.minimum(rad, r_min + (rad - r_min) * np.abs(2 * us - 1) ** 2)
     via = [[c[0] + R * np.cos(a0 + u * da), c[1] + R * np.sin(a0 + u * da), lift] for u, R in zip(us, rad)]
-    return _pick_place(world, s, tm, rng, b, [xy[0], xy[1], 0.0], lift, via=via)
+    return pr.pick_place(world, s, tm, rng, b, [xy[0], xy[1], 0.0], lift, via=via)
 
 
 def _open_lid(world, s, tm, rng, label, prm):
@@ -242,16 +104,16 @@ def _open_lid(world, s, tm, rng, label, prm):
         T0 = P0[ct]
         dest = T0[:3, 3] + np.array([u[0], u[1], 0.0]) * rng.uniform(0.08, 0.12)
         pts = [T0[:3, 3], T0[:3, 3] + [0, 0, rng.uniform(0.05, 0.08)], dest + [0, 0, 0.06], dest]
-        T_grasp = _grasp_top(P0[lid], world.objects[lid].height(), 0.011)
+        T_grasp = pr.grasp_top(P0[lid], world.objects[lid].height(), 0.011)
         T_grasp_c = T_grasp  # the hand holds the knob, the whole container comes along
-        return _carry(world, s, tm, ct, T_grasp_c, 0.026, _legs(pts), T0[:3, :3], True, riders=(lid,))
+        return pr.carry(world, s, tm, ct, T_grasp_c, 0.026, pr.legs(pts), T0[:3, :3], True, riders=(lid,))
     if label == "misplacement":
         dist = rng.uniform(0.015, 0.03)
         prm["distance"] = float(dist)
     xy = seat[:2] + u * dist
-    z = _final_on_support(world, P0, lid, xy)
+    z = pr.final_on_support(world, P0, lid, xy)
     T0 = P0[lid]
-    T_grasp = _grasp_top(T0, world.objects[lid].height(), 0.011)
+    T_grasp = pr.grasp_top(T0, world.objects[lid].height(), 0.011)
     R_f = geo.rot_z(np.radians(rng.uniform(-10, 10))) @ T0[:3, :3]
     if label == "interpenetration":
         sink = rng.uniform(0.03, 0.05)
@@ -259,7 +121,7 @@ def _open_lid(world, s, tm, rng, label, prm):
         pts = [seat, seat - [0, 0, sink], [xy[0], xy[1], seat[2] - sink], [xy[0], xy[1], z]]
     else:
         pts = [seat, [seat[0], seat[1], lift], [xy[0], xy[1], max(lift, z + 0.02)], [xy[0], xy[1], z]]
-    return _carry(world, s, tm, lid, T_grasp, 0.026, _legs(pts), R_f, True)
+    return pr.carry(world, s, tm, lid, T_grasp, 0.026, pr.legs(pts), R_f, True)
 
 
 def _press(world, s, tm, rng, label, prm):
@@ -272,9 +134,9 @@ def _press(world, s, tm, rng, label, prm):
         prm["moved_object"] = "stapler_base"
         T_grasp = geo.pose(geo.rot_z(np.arctan2(Tb[1, 1], Tb[0, 1])) @ DOWN,
                            geo.apply(Tb, np.array([[0.045, 0.0, 0.012]]))[0])
-        dest = Tb[:3, 3] + _rand_dir(rng) * rng.uniform(0.07, 0.1)
+        dest = Tb[:3, 3] + pr.rand_dir(rng) * rng.uniform(0.07, 0.1)
         pts = [Tb[:3, 3], Tb[:3, 3] + [0, 0, rng.uniform(0.04, 0.06)], dest + [0, 0, 0.05], dest]
-        return _carry(world, s, tm, b, T_grasp, 0.042, _legs(pts), Tb[:3, :3], True, riders=(a,))
+        return pr.carry(world, s, tm, b, T_grasp, 0.042, pr.legs(pts), Tb[:3, :3], True, riders=(a,))
     th_f = np.radians(rng.uniform(0.0, 1.2))
     if label == "misplacement":
         th_f = np.radians(rng.uniform(9.0, 14.0))
@@ -309,7 +171,7 @@ def _hammer(world, s, tm, rng, label, prm):
         prm["moved_object"] = "block"
         d = np.array(world.params["strike_dir"])
         dest = P0[bk][:3, 3] + d * rng.uniform(0.05, 0.08)
-        return _pick_place(world, s, tm, rng, bk, dest, rng.uniform(0.06, 0.09))
+        return pr.pick_place(world, s, tm, rng, bk, dest, rng.uniform(0.06, 0.09))
     T0 = P0[h]
     d = np.array(world.params["strike_dir"])
     perp = np.array([-d[1], d[0], 0.0])
@@ -333,7 +195,7 @@ def _hammer(world, s, tm, rng, label, prm):
     o0 = T0[:3, 3]
     o_pre = pre - head
     o_end = end - head
-    cuts = _split(tm, [0.0, 0.22, 0.55, 0.72, 0.86], 0.86)
+    cuts = pr.split(tm, [0.0, 0.22, 0.55, 0.72, 0.86], 0.86)
     R0 = T0[:3, :3]
     segs = [mo.Segment(cuts[0], cuts[1], mo.line(o0, [o0[0], o0[1], lift]), R0, R0),
             mo.Segment(cuts[1], cuts[2], mo.line([o0[0], o0[1], lift], [o_pre[0], o_pre[1], lift]), R0, R0),
@@ -344,7 +206,7 @@ def _hammer(world, s, tm, rng, label, prm):
     poses = np.repeat(P0[:, None], len(s), axis=1)
     poses[h] = P
     T_grasp = geo.pose(geo.rot_z(np.arctan2(T0[1, 1], T0[0, 1])) @ DOWN, geo.apply(T0, np.array([[0.0, 0.0, 0.011]]))[0])
-    ee, w = _gripper(s, tm, T_grasp, _carried_ee(P, T0, T_grasp), 0.024, release=False)
+    ee, w = pr.gripper(s, tm, T_grasp, pr.carried_ee(P, T0, T_grasp), 0.024, release=False)
     return poses, ee, w
 
 
@@ -362,7 +224,7 @@ def _pour(world, s, tm, rng, label, prm):
         T_grasp = geo.pose(geo.rot_z(yaw) @ DOWN, rim + [0, 0, hb - 0.012])
         dest = bowl_c + to_cup * rng.uniform(0.06, 0.09)
         pts = [bowl_c, bowl_c + [0, 0, rng.uniform(0.05, 0.08)], dest + [0, 0, 0.05], dest]
-        return _carry(world, s, tm, bw, T_grasp, 0.005, _legs(pts), P0[bw][:3, :3], True)
+        return pr.carry(world, s, tm, bw, T_grasp, 0.005, pr.legs(pts), P0[bw][:3, :3], True)
     T0 = P0[cp]
     hc = world.params["mouth_local"][2]
     u = bowl_c - T0[:3, 3]
@@ -374,7 +236,7 @@ def _pour(world, s, tm, rng, label, prm):
     mouth = bowl_c + np.concatenate([np.clip(rng.normal(0, 0.004, 2), -0.008, 0.008), [0.0]])
     mouth[2] = hb + rng.uniform(0.05, 0.06)
     if label == "misplacement":
-        off = _rand_dir(rng) * rng.uniform(0.12, 0.16)
+        off = pr.rand_dir(rng) * rng.uniform(0.12, 0.16)
         prm["offset"] = [float(v) for v in off[:2]]
         mouth = mouth + off
     if label == "interpenetration":
@@ -384,7 +246,7 @@ def _pour(world, s, tm, rng, label, prm):
     o_f = mouth - R_f @ np.array([0.0, 0.0, hc])
     z_pre = rng.uniform(0.11, 0.14)
     o0 = T0[:3, 3]
-    cuts = _split(tm, [0.0, 0.25, 0.6, 0.88], 0.88)
+    cuts = pr.split(tm, [0.0, 0.25, 0.6, 0.88], 0.88)
     R0 = T0[:3, :3]
     segs = [mo.Segment(cuts[0], cuts[1], mo.line(o0, [o0[0], o0[1], z_pre]), R0, R0),
             mo.Segment(cuts[1], cuts[2], mo.line([o0[0], o0[1], z_pre], [o_f[0], o_f[1], z_pre]), R0, R0),
@@ -394,7 +256,7 @@ def _pour(world, s, tm, rng, label, prm):
     poses[cp] = P
     R_g = np.stack([axis, np.cross([0.0, 0.0, -1.0], axis), [0.0, 0.0, -1.0]], axis=1)
     T_grasp = geo.pose(R_g, o0 + [0, 0, hc - 0.015])
-    ee, w = _gripper(s, tm, T_grasp, _carried_ee(P, T0, T_grasp), 2 * world.params["cup_radius"], release=False)
+    ee, w = pr.gripper(s, tm, T_grasp, pr.carried_ee(P, T0, T_grasp), 2 * world.params["cup_radius"], release=False)
     return poses, ee, w
 
 
@@ -433,9 +295,9 @@ def _teleport(world, s, tm, rng, poses, ee, prm, mover):
         phi = np.radians(prm["direction_deg"])
         jump = np.array([np.cos(phi), np.sin(phi), 0.0]) * (1 if rng.uniform() < 0.5 else -1) * rng.uniform(0.10, 0.13)
     elif task == "pour":
-        jump = _rand_dir(rng) * rng.uniform(0.12, 0.16)
+        jump = pr.rand_dir(rng) * rng.uniform(0.12, 0.16)
     else:
-        jump = _rand_dir(rng) * rng.uniform(0.07, 0.12)
+        jump = pr.rand_dir(rng) * rng.uniform(0.07, 0.12)
     k = max(k, 1)
     prm.update({"frame": k, "jump": [float(v) for v in jump]})
     poses[mover, k:, :3, 3] += jump
@@ -488,7 +350,7 @@ def script_rollout(world: WorldSpec, T: int, label: str, rng: np.random.Generato
     if label not in LABELS:
         raise ValueError(f"unknown rollout label {label!r}; expected one of {', '.join(LABELS)}")
     s = np.linspace(0.0, 1.0, T)
-    tm = _timing(rng)
+    tm = pr.timing(rng)
     prm: dict[str, Any] = {}
     poses, ee, w = _TASKS[world.task](world, s, tm, rng, label, prm)
     M = len(world.objects)

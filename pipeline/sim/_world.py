@@ -56,11 +56,13 @@ class PartSpec:
     material: str = "matte"  # "matte" | "plastic" | "metal" | "wood"
 
     def to_dict(self) -> dict[str, Any]:
+        """As plain JSON-able data."""
         return {"kind": self.kind, "size": list(self.size), "offset": list(self.offset),
                 "color": list(self.color), "material": self.material}
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "PartSpec":
+        """Inverse of `to_dict`."""
         return PartSpec(d["kind"], tuple(d["size"]), tuple(d["offset"]), tuple(d["color"]), d["material"])
 
 
@@ -83,17 +85,21 @@ class ObjectSpec:
         return np.concatenate([geo.part_samples(p.kind, p.size) + np.array(p.offset) for p in self.parts])
 
     def local_vertices(self) -> np.ndarray:
+        """(V, 3) vertices of every part, in the object's frame."""
         return np.concatenate([geo.part_mesh(p.kind, p.size)[0] + np.array(p.offset) for p in self.parts])
 
     def height(self) -> float:
+        """Height of the object's top above its origin, metres."""
         return max(p.offset[2] + geo.part_top(p.kind, p.size) for p in self.parts)
 
     def to_dict(self) -> dict[str, Any]:
+        """As plain JSON-able data."""
         return {"name": self.name, "instance_id": self.instance_id, "parts": [p.to_dict() for p in self.parts],
                 "T_world_obj": list(self.T_world_obj)}
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "ObjectSpec":
+        """Inverse of `to_dict`."""
         return ObjectSpec(d["name"], int(d["instance_id"]), tuple(PartSpec.from_dict(p) for p in d["parts"]),
                           tuple(float(v) for v in d["T_world_obj"]))
 
@@ -116,12 +122,14 @@ class WorldSpec:
 
     @property
     def camera(self) -> Camera:
+        """The tabletop camera (K and T_world_cam)."""
         return Camera(K=np.array(self.K, dtype=np.float64).reshape(3, 3),
                       T_world_cam=np.array(self.T_world_cam, dtype=np.float64).reshape(4, 4),
                       width=self.width, height=self.height)
 
     @property
     def object_names(self) -> tuple[str, ...]:
+        """Object names in instance-id order."""
         return tuple(o.name for o in self.objects)
 
     def index(self, name: str) -> int:
@@ -132,6 +140,7 @@ class WorldSpec:
         raise KeyError(f"world {self.task!r} has no object {name!r}; objects: {', '.join(self.object_names)}")
 
     def obj(self, name: str) -> ObjectSpec:
+        """The named object."""
         return self.objects[self.index(name)]
 
     def initial_poses(self) -> np.ndarray:
@@ -139,6 +148,7 @@ class WorldSpec:
         return np.stack([o.pose for o in self.objects])
 
     def to_dict(self) -> dict[str, Any]:
+        """As plain JSON-able data (the session's evaluation-only folder)."""
         return {"task": self.task, "seed": self.seed, "width": self.width, "height": self.height,
                 "K": list(self.K), "T_world_cam": list(self.T_world_cam),
                 "objects": [o.to_dict() for o in self.objects], "instruction": self.instruction,
@@ -147,6 +157,7 @@ class WorldSpec:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "WorldSpec":
+        """Inverse of `to_dict`."""
         return WorldSpec(
             task=d["task"], seed=int(d["seed"]), width=int(d["width"]), height=int(d["height"]),
             K=tuple(float(v) for v in d["K"]), T_world_cam=tuple(float(v) for v in d["T_world_cam"]),

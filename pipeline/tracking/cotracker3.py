@@ -33,6 +33,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.core.types import Rollout, Track2D
 
@@ -215,6 +216,11 @@ class CoTracker3:
         self.model = model
         self.name = f"cotracker3:{config.variant}" + (":random-weights" if random else "")
         _log_licence(config, random)
+
+    @classmethod
+    def from_choice(cls, arg: str, *, device: str, config: PipelineConfig) -> "CoTracker3":
+        """`--tracker cotracker3[:REPO_DIR]`: the checkout from the choice, else from the environment."""
+        return cls(CoTrackerConfig.from_env(repo_dir=arg or None, device=device))
 
     def track(self, rollout: Rollout, query_uv: np.ndarray, ctx: StageContext | None = None, *,
               support_mask: np.ndarray | None = None) -> Track2D:

@@ -1,36 +1,18 @@
-"""2D keypoint tracking through a rollout (paper Sec. III-B, step (i): CoTracker in the paper).
+"""The embedded tracking backend (the paper uses CoTracker3: `cotracker3.py`).
 
-The embedded backend is OpenCV's pyramidal Lucas-Kanade, frame to frame from the query points at
+It is OpenCV's pyramidal Lucas-Kanade, frame to frame from the query points at
 frame 0, with a forward-backward check and an appearance check. It sees only the frames.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Protocol
 
 import cv2
 import numpy as np
 
 from pipeline.core.context import StageContext
 from pipeline.core.types import Rollout, Track2D
-
-
-class Tracker(Protocol):
-    """A point tracker: follows query points given at frame 0 through one rollout."""
-
-    name: str
-
-    def track(
-        self, rollout: Rollout, query_uv: np.ndarray, ctx: StageContext, *, support_mask: np.ndarray | None = None
-    ) -> Track2D:
-        """Track (K, 2) query pixels from frame 0; returns (T, K) tracks.
-
-        `support_mask` is an optional (H, W) int instance-id image of frame 0 (the observation's
-        masks, as CoTracker takes a segmentation mask for its support grid): a tracker may track
-        extra support points on each instance to keep the queries on that instance.
-        """
-        ...
 
 
 @dataclass(frozen=True)

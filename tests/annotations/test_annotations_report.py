@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from emboalign_viz.report.tables import build_report, report_cli, write_report
+from emboalign_viz.report import build_report, report_cli, write_report
+from emboalign_viz.store import Annotation, AnnotationStore
 from tests.annotations.fakes import trials_store  # noqa: F401  (fixture)
 
 
@@ -150,8 +151,6 @@ def test_files_written(trials_store, tmp_path):
 
 
 def test_labels_of_missing_sessions_are_reported_as_problems(tmp_path):
-    from emboalign_viz.store.annotations import Annotation, AnnotationStore
-
     AnnotationStore(tmp_path).add(Annotation("20250101-000000-gone-s0-0000", "alice", "failure", "other"))
     r = build_report(tmp_path)
     assert r.trials == () and "20250101-000000-gone-s0-0000" in r.problems[0]

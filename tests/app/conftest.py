@@ -14,6 +14,10 @@ from pathlib import Path
 import pytest
 import viser
 
+from emboalign_viz.app.server import serve
+from emboalign_viz.app.state import AppState
+from emboalign_viz.store.sessions import SessionStore
+
 from tests.app.synthetic_trial import SyntheticTrial
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
@@ -36,10 +40,6 @@ def server():
 @pytest.fixture
 def make_app(tmp_path, server):
     """Build the app on `server` around a trial (a SyntheticTrial by default), stored under tmp_path."""
-    from emboalign_viz.app.server import serve
-    from emboalign_viz.app.state import AppState
-    from emboalign_viz.store.sessions import SessionStore
-
     apps = []
 
     def build(trial=None, *, recording=None, store_session=True):

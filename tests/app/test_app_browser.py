@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import pytest
 
+from pipeline.core.config import PipelineConfig
 from pipeline.core.types import STAGES
-from tests.app.synthetic_trial import wait_for
-from tests.app.synthetic_trial import open_page
+
+from emboalign_viz.app.opening import demo_state
+from emboalign_viz.app.server import serve
+
+from tests.app.synthetic_trial import open_page, wait_for
 
 
 pytestmark = pytest.mark.browser
@@ -59,11 +64,6 @@ def test_two_pages_keep_their_own_frame(make_app, browser_context_factory, artif
 
 def test_real_demo_page(tmp_path, server, browser_context_factory, artifacts):
     """The embedded tabletop in the browser: the observation cloud, then every stage the pipeline runs."""
-    from pipeline.core.config import PipelineConfig
-
-    from emboalign_viz.app.server import serve
-    from emboalign_viz.cli.app import demo_state
-
     state = demo_state(store=tmp_path, config=PipelineConfig(n_rollouts=6, n_frames=24))
     app = serve(state, server, url=f"http://127.0.0.1:{server.get_port()}")
     try:
@@ -85,8 +85,6 @@ def test_real_demo_page(tmp_path, server, browser_context_factory, artifacts):
 
 def test_click_on_the_image_in_the_3d_view_picks_the_pixel(make_app, browser_context_factory, artifacts):
     """A real click in the page's 3D view, on the image shown on the camera's image plane."""
-    import numpy as np
-
     app = make_app()
     app.state.submit("all")
     assert app.state.wait_idle(30)

@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 import pytest
 
 from pipeline.core.types import STAGES
 
-from emboalign_viz.app.state import trial_from_session
+from emboalign_viz.app import launch
 from emboalign_viz.app.panels.rollouts import option_label, rollout_rows
-from emboalign_viz.app.panels.scene import CLOUD, KEYPOINTS, SHORTCUTS, XI0, XI_OPT
+from emboalign_viz.app.panels.scene import CLOUD, SHORTCUTS
+from emboalign_viz.app.restore import trial_from_session
+from emboalign_viz.app.server import ClientView
+from emboalign_viz.store.sessions import SessionStore
+
 from tests.app.synthetic_trial import SyntheticTrial, wait_for
 
 
@@ -197,8 +203,6 @@ def test_copy_link_and_rerun_command(make_app):
 
 
 def test_two_clients_keep_their_own_selection_and_frame(make_app, server):
-    from emboalign_viz.app.server import ClientView
-
     app = make_app()
     a = app.view_for_server()
     b = ClientView(app, server, -2)  # a second stand-in client on the same server
@@ -246,15 +250,11 @@ def test_trial_from_session_shows_a_failed_stage(make_app):
 
 
 def test_busy_port_is_an_error_and_public_host_warns(server, capsys):
-    import io
-
-    from emboalign_viz.cli.app import PortBusy, check_port, start_server
-
-    with pytest.raises(PortBusy, match=f"port {server.get_port()} on 127.0.0.1 is busy"):
-        check_port("127.0.0.1", server.get_port())
+    with pytest.raises(launch.PortBusy, match=f"port {server.get_port()} on 127.0.0.1 is busy"):
+        launch.check_port("127.0.0.1", server.get_port())
     out = io.StringIO()
     with pytest.warns(UserWarning, match="anyone who can reach this port"):
-        s2, url = start_server("0.0.0.0", 0, out=out)
+        s2, url = launch.start_server("0.0.0.0", 0, out=out)
     try:
         assert "warning: binding 0.0.0.0" in out.getvalue()
         assert url.startswith("http://127.0.0.1:")
@@ -263,14 +263,11 @@ def test_busy_port_is_an_error_and_public_host_warns(server, capsys):
 
 
 def test_session_picker_opens_a_stored_session(make_app, tmp_path):
-    import io
-
-    from emboalign_viz.cli import app as app_cli
     built = make_app()
     built.view_for_server().stages.all_button.value = True
     assert built.state.wait_idle(30)
     root = built.state.session.path.parent
-    picker_app = app_cli.app(root, port=0, block=False, out=io.StringIO())
+    picker_app = launch.app(root, port=0, block=False, out=io.StringIO())
     try:
         assert picker_app.state is None
         assert picker_app.picker.pick.value.startswith(built.state.session.session_id)
@@ -282,14 +279,10 @@ def test_session_picker_opens_a_stored_session(make_app, tmp_path):
 
 
 def test_demo_command_prints_the_url_and_refuses_a_busy_port(tmp_path, server):
-    import io
-
-    from emboalign_viz.cli import app as app_cli
-    with pytest.raises(app_cli.PortBusy, match="is busy"):
-        app_cli.demo(port=server.get_port(), store=tmp_path, block=False, out=io.StringIO())
+    with pytest.raises(launch.PortBusy, match="is busy"):
+        launch.demo(port=server.get_port(), store=tmp_path, block=False, out=io.StringIO())
     out = io.StringIO()
-    demo = app_cli.open_session  # a stored session opened at a rollout and frame
-    from emboalign_viz.store.sessions import SessionStore
+    demo = launch.open_session  # a stored session opened at a rollout and frame
 
     sess = SessionStore(tmp_path).create(SyntheticTrial().config, "synthetic", task="stack")
     app = demo(sess.path, port=0, rollout=1, frame=2, block=False, out=out)

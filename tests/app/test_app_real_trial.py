@@ -2,21 +2,22 @@
 
 from __future__ import annotations
 
-import pytest
-
 from pipeline.core.config import PipelineConfig
 from pipeline.core.types import STAGES
+from pipeline.keypoints.edits import swap_keypoints
 
-from emboalign_viz.app.state import trial_from_session
+from emboalign_viz.app.opening import demo_state
 from emboalign_viz.app.panels.stages import STATE_LABELS
+from emboalign_viz.app.restore import stale_in_session, trial_from_session
+from emboalign_viz.app.server import serve
+from emboalign_viz.app.state import AppState
+from emboalign_viz.runner import run_headless
+from emboalign_viz.store import Session
 
 SMALL = dict(n_rollouts=6, n_frames=24)
 
 
 def test_demo_session_then_run_all_in_the_app(tmp_path, server):
-    from emboalign_viz.app.server import serve
-    from emboalign_viz.cli.app import demo_state
-
     state = demo_state(store=tmp_path, config=PipelineConfig(**SMALL))
     app = serve(state, server, url="")
     try:
@@ -45,9 +46,6 @@ def test_demo_session_then_run_all_in_the_app(tmp_path, server):
 
 
 def test_open_a_headless_run_shows_what_ran(tmp_path):
-    from emboalign_viz.runner import run_headless
-    from emboalign_viz.store.sessions import Session
-
     summary = run_headless(PipelineConfig(**SMALL), store=tmp_path, rerun=False)
     session = Session.load(summary["session"])
     trial = trial_from_session(session)
@@ -69,11 +67,6 @@ def test_open_a_headless_run_shows_what_ran(tmp_path):
 
 def test_reopen_after_an_upstream_edit_shows_downstream_stale(tmp_path):
     """A keypoint edit stored after the later stages ran makes them stale when the session reopens."""
-    from emboalign_viz.app.state import AppState, stale_in_session
-    from pipeline.keypoints.edits import swap_keypoints
-    from emboalign_viz.runner import run_headless
-    from emboalign_viz.store.sessions import Session
-
     summary = run_headless(PipelineConfig(**SMALL), store=tmp_path, rerun=False)
     session = Session.load(summary["session"])
     assert stale_in_session(session) == {}  # a fresh run: nothing is stale

@@ -14,10 +14,12 @@ import pytest
 
 from pipeline.core.config import PipelineConfig
 
+from emboalign_viz.app.opening import demo_state
 from emboalign_viz.app.program_edits import ProgramEdit
-from tests.app.synthetic_trial import wait_for
+from emboalign_viz.app.server import serve
+
+from tests.app.synthetic_trial import open_page, wait_for
 from tests.app.test_constraints_panel import rejecting_constraint
-from tests.app.synthetic_trial import open_page
 
 
 pytestmark = pytest.mark.browser
@@ -33,9 +35,6 @@ def _editor(page):
 
 def test_apply_an_edit_in_the_page_that_rejects_the_accepted_rollout(tmp_path, server, browser_context_factory,
                                                                      artifacts):
-    from emboalign_viz.app.server import serve
-    from emboalign_viz.cli.app import demo_state
-
     state = demo_state(store=tmp_path, config=PipelineConfig(n_rollouts=6, n_frames=24, lift_all=True))
     app = serve(state, server, url=f"http://127.0.0.1:{server.get_port()}")
     try:

@@ -6,18 +6,18 @@ import time
 
 import pytest
 
+from pipeline.core.config import PipelineConfig
+from pipeline.robot.dispatch import DispatchConfig
+
+from emboalign_viz.app.server import serve
+from emboalign_viz.app.opening import demo_state
+
 from tests.app.synthetic_trial import open_page, wait_for
 
 pytestmark = pytest.mark.browser
 
 
 def test_dispatch_from_the_page_to_the_simulated_controller(tmp_path, server, browser_context_factory, artifacts):
-    from pipeline.core.config import PipelineConfig
-    from pipeline.robot.dispatch import DispatchConfig
-
-    from emboalign_viz.app.server import serve
-    from emboalign_viz.cli.app import demo_state
-
     state = demo_state(store=tmp_path, config=PipelineConfig(n_rollouts=6, n_frames=24, seed=3))
     app = serve(state, server, url=f"http://127.0.0.1:{server.get_port()}")
     # A busy test process (an app, a viser server, a browser and a controller): looser watchdogs here;

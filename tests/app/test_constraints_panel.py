@@ -12,8 +12,14 @@ import pytest
 
 from pipeline.core.config import PipelineConfig
 
+from emboalign_viz.app.opening import demo_state
+from emboalign_viz.app.panels.annotate import label_context
 from emboalign_viz.app.program_edits import ProgramEdit, original_program, unified_diff
-from tests.app.synthetic_trial import SyntheticTrial, wait_for
+from emboalign_viz.app.server import serve
+from emboalign_viz.store import Session
+from emboalign_viz.store.annotations import Annotation, AnnotationStore, annotation_context
+
+from tests.app.synthetic_trial import wait_for
 
 EDITED = '''def above(end_effector, keypoints):
     """green above red, by 6 cm"""
@@ -171,14 +177,10 @@ def test_eps_and_lambda_are_applied_like_the_program(make_app):
     assert "eps **0.05**" in view.constraints.header.content
     # The edit persists: the session's config (what a reopen and `report` read) follows the trial's,
     # so the annotate panel and the report judge a label "outdated" against the same parameters.
-    from emboalign_viz.store.annotations import annotation_context
-    from emboalign_viz.app.panels.annotate import label_context
-    from emboalign_viz.store.sessions import Session
 
     reloaded = Session.load(app.state.session.path)
     assert reloaded.config.eps == 0.05 and reloaded.config.optimize.lam == 2.5
     assert reloaded.manifest["config_initial"]["eps"] == before.eps
-    from emboalign_viz.store.annotations import Annotation, AnnotationStore
 
     version, params = label_context(app.state)
     label = Annotation(app.state.session.session_id, "me", "failure", "other", constraint_version=version, params=params)
@@ -241,9 +243,6 @@ def test_unified_diff_is_empty_for_equal_sources():
 
 @pytest.fixture
 def real_app(tmp_path, server):
-    from emboalign_viz.app.server import serve
-    from emboalign_viz.cli.app import demo_state
-
     state = demo_state(store=tmp_path, config=PipelineConfig(n_rollouts=6, n_frames=24, lift_all=True))
     app = serve(state, server, url=f"http://127.0.0.1:{server.get_port()}")
     state.submit("all")

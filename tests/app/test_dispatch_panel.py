@@ -8,10 +8,14 @@ import numpy as np
 import pytest
 
 from pipeline.core.config import PipelineConfig
+from pipeline.graph.trial import Trial
+from pipeline.robot.dispatch import DispatchConfig
 from pipeline.sim import make_world
 
-from emboalign_viz.app.server import ClientView
+from emboalign_viz.app.server import ClientView, serve
 from emboalign_viz.app.state import AppState
+from emboalign_viz.store.sessions import SessionStore
+
 from tests.app.synthetic_trial import wait_for
 
 CFG = PipelineConfig(n_rollouts=6, n_frames=24, seed=3)  # seed 0 accepts no rollout at N = 6, T = 24
@@ -20,8 +24,6 @@ CFG = PipelineConfig(n_rollouts=6, n_frames=24, seed=3)  # seed 0 accepts no rol
 @pytest.fixture(scope="module")
 def optimized_trial():
     """A real embedded trial (stack, seed 3) run up to optimize, shared by the tests (read-only)."""
-    from pipeline.graph.trial import Trial
-
     trial = Trial(CFG, world=make_world(CFG.task, CFG.seed, CFG.width, CFG.height))
     for s in ("observation", "keypoints", "constraints", "rollouts", "plausibility", "tracking", "depth",
               "selection", "grasp", "retarget", "optimize"):
@@ -33,16 +35,11 @@ def optimized_trial():
 
 @pytest.fixture
 def robot_app(tmp_path, server, optimized_trial):
-    from emboalign_viz.app.server import serve
-    from emboalign_viz.store.sessions import SessionStore
-
     session = SessionStore(tmp_path / "store").create(CFG, "stack", task=CFG.task)
     state = AppState(optimized_trial, session)
     apps = []
 
     def build(token=None):
-        from pipeline.robot.dispatch import DispatchConfig
-
         app = serve(state, server, url="", dispatch_token=token)
         # The panel's flow is under test here; the 100 ms feedback watchdog is tested in tests/robot
         # and the 0.08 rad deviation limit (an app, a viser server and a controller in one busy test

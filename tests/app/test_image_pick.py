@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
+from pipeline.core.types import Camera
 
 from emboalign_viz.app.image_pick import camera_image_plane, pixel_from_ray
-from pipeline.core.types import Camera
 
 
 def _camera() -> Camera:
     K = np.array([[343.1, 0, 158.7], [0, 341.9, 121.4], [0, 0, 1]])
-    from scipy.spatial.transform import Rotation
 
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("xyz", [-2.3, 0.4, 0.9]).as_matrix()

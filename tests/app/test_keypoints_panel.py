@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import re
 
+import cv2
 import numpy as np
 import pytest
 
 from pipeline.core.config import PipelineConfig
+from pipeline.core.types import STAGES
 from pipeline.depth.lifting import backproject
 from pipeline.graph.trial import Trial
-from pipeline.core.types import STAGES
-
 from pipeline.keypoints import edits as ke
-from emboalign_viz.app.state import trial_from_session
+
+from emboalign_viz.app.restore import trial_from_session
+
 from tests.app.synthetic_trial import SyntheticTrial
 
 DOWNSTREAM = ("constraints", "tracking", "depth", "selection", "grasp", "retarget", "optimize", "execute")
@@ -26,7 +28,7 @@ def click(button) -> None:
 @pytest.fixture(scope="module")
 def real_obs_kp():
     """The embedded tabletop's observation and proposed keypoints (stack, seed 0)."""
-    from pipeline.sim import make_world
+    from pipeline.sim import make_world  # heavy: pipeline.sim loads open3d
 
     cfg = PipelineConfig(n_rollouts=6, n_frames=24)
     with Trial(cfg, world=make_world(cfg.task, cfg.seed, cfg.width, cfg.height)) as trial:
@@ -37,8 +39,6 @@ def real_obs_kp():
 
 def _interior_pixel(obs, iid: int, not_near: np.ndarray | None = None) -> tuple[float, float]:
     """A pixel deep inside mask iid (its depth is the object's, not an edge's)."""
-    import cv2
-
     m = (obs.instance_masks == iid).astype(np.uint8)
     dist = cv2.distanceTransform(m, cv2.DIST_L2, 5)
     if not_near is not None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from emboalign_viz.app.program_edits import iterate_poses, trajectory_inputs
+from emboalign_viz.app.server import ClientView
 
 
 def click(button) -> None:
@@ -72,7 +73,6 @@ def test_slider_and_step_buttons_show_iterate_k(make_app):
 
 def test_two_views_keep_their_own_iteration(make_app):
     app, view = _optimized(make_app)
-    from emboalign_viz.app.server import ClientView
 
     other = ClientView(app, app.server, -2)
     view.optimizer.set_iteration(1)

@@ -5,10 +5,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from pipeline.core.config import PipelineConfig
+
 from emboalign_viz.cli.main import main
-from emboalign_viz.store.sessions import SessionStore, validate_session
+from emboalign_viz.runner import run_headless
+from emboalign_viz.store import SessionStore, validate_session
 
 
 def _last_json(out: str) -> dict:
@@ -80,12 +84,9 @@ def test_session_validate_reports_file_and_field(tmp_path, capsys):
 
 def test_real_run_recording_reads_back(tmp_path):
     """The .rrd of a real headless run holds every stage's entities with the run's values."""
-    import numpy as np
-    import rerun as rr
+    import rerun as rr  # heavy: rerun reads the recording back
 
-    from emboalign_viz import rerun_log as rl
-    from emboalign_viz.runner import run_headless
-    from pipeline.core.config import PipelineConfig
+    from emboalign_viz import rerun_log as rl  # heavy: loads rerun
 
     summary = run_headless(PipelineConfig(task="stack", seed=0, n_rollouts=4, n_frames=16,
                                           fallback="min-cost"), store=tmp_path)

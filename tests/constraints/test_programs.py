@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from pipeline.constraints import (
     scope_mask,
     spatial_cost,
 )
-from emboalign_viz.bench.rescore import BENCH_METADATA, BENCH_PROGRAM, _loop_values
+from emboalign_viz.bench.rescore import BENCH_METADATA, BENCH_PROGRAM, _loop_values, _rollouts, _source
 
 HELPERS = '''
 def midpoint(a, b):
@@ -127,8 +128,6 @@ def test_control_flow_is_vectorized_and_equal_to_the_loop(sandbox, scene):
 
 
 def test_rekep_style_program_is_vectorized_and_exact(sandbox):
-    from emboalign_viz.bench.rescore import _rollouts, _source
-
     ee, kp = _rollouts(4, 12, 12)
     grasped = np.zeros(12, bool)
     grasped[[0, 1]] = True
@@ -189,8 +188,6 @@ def test_scope_mask():
     np.testing.assert_array_equal(np.flatnonzero(m[:, 2]), [7])
     np.testing.assert_array_equal(np.flatnonzero(m[:, 3]), [2, 3, 4, 5, 6, 7])
     assert scope_mask(p, 8, mode="uniform").all()
-    from dataclasses import replace
-
     off = replace(p, constraints=(replace(p.constraints[0], enabled=False),) + p.constraints[1:])
     assert not scope_mask(off, 8)[:, 0].any() and not scope_mask(off, 8, "uniform")[:, 0].any()
     with pytest.raises(ValueError):

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from pipeline.constraints import Sandbox, SandboxConfig, parse_program, scope_mask, spatial_cost, spatial_costs
-from pipeline.constraints import parse as _parse
+from pipeline.constraints.analysis import analyze
 from emboalign_viz.bench.rescore import BENCH_METADATA, _body_edit_source, _loop_values, _rollouts, _source
-from pipeline.core.types import RolloutCost
+from pipeline.core.types import RolloutCost, Violation
 
 N, T, K = 5, 9, 12
 
@@ -36,7 +36,7 @@ def test_resident_inputs_equal_sending_arrays(sandbox, rollouts):
     ee, kp, grasped = rollouts
     inputs = sandbox.put_inputs(ee, kp, key="lifted")
     assert (inputs.rollouts, inputs.timesteps, inputs.rows, inputs.num_keypoints) == (N, T, N * T, K)
-    assert inputs.wire_id in sandbox._resident
+    assert inputs.wire_id in sandbox._worker.resident
     for edit in range(3):
         program = parse_program(_source(edit), metadata=BENCH_METADATA)
         sent = sandbox.evaluate(program, ee.reshape(-1, 3), kp.reshape(-1, K, 3), grasped)
@@ -88,8 +88,8 @@ def test_rescore_merges_evaluation_errors(sandbox, rollouts):
 
 
 def _kill_worker(sb: Sandbox) -> None:
-    os.kill(sb._proc.pid, signal.SIGKILL)
-    sb._proc.wait(timeout=5)
+    os.kill(sb._worker.proc.pid, signal.SIGKILL)
+    sb._worker.proc.wait(timeout=5)
 
 
 def test_worker_respawn_resends_inputs_transparently(rollouts):
@@ -102,7 +102,7 @@ def test_worker_respawn_resends_inputs_transparently(rollouts):
         again = sb.evaluate_inputs(program, inputs, grasped)
         assert sb.respawns == 1
         _same(first, again)
-        assert inputs.wire_id in sb._resident  # re-sent with that call, resident again
+        assert inputs.wire_id in sb._worker.resident  # re-sent with that call, resident again
 
 
 def test_inputs_survive_a_time_out(rollouts):
@@ -115,9 +115,9 @@ def test_inputs_survive_a_time_out(rollouts):
         t0 = time.monotonic()
         hung = sb.evaluate_inputs(parse_program(spin), inputs, grasped)
         assert time.monotonic() - t0 < 2.0 and "timed out" in hung.errors["goal_spin"]
-        assert sb.respawns == 1 and inputs.wire_id not in sb._resident
+        assert sb.respawns == 1 and inputs.wire_id not in sb._worker.resident
         _same(ok, sb.evaluate_inputs(program, inputs, grasped))  # a fresh worker, inputs sent again
-        assert inputs.wire_id in sb._resident
+        assert inputs.wire_id in sb._worker.resident
 
 
 def test_worker_that_lost_the_inputs_gets_them_again(sandbox, rollouts):
@@ -126,12 +126,12 @@ def test_worker_that_lost_the_inputs_gets_them_again(sandbox, rollouts):
     program = parse_program(_source(4), metadata=BENCH_METADATA)
     first = sandbox.evaluate_inputs(program, inputs, grasped)
     sandbox.release_inputs(inputs)  # dropped with the next request...
-    assert inputs.wire_id not in sandbox._resident
+    assert inputs.wire_id not in sandbox._worker.resident
     _same(first, sandbox.evaluate_inputs(program, inputs, grasped))  # ...which sends them inline
     # The parent believes they are resident but the worker forgot them: it asks, the parent re-sends.
-    sandbox._drops.append(inputs.wire_id)
+    sandbox._worker.drops.append(inputs.wire_id)
     sandbox.evaluate(program, ee[0], kp[0], grasped)
-    assert inputs.wire_id in sandbox._resident
+    assert inputs.wire_id in sandbox._worker.resident
     _same(first, sandbox.evaluate_inputs(program, inputs, grasped))
 
 
@@ -140,9 +140,9 @@ def test_inputs_over_the_budget_are_sent_every_time(rollouts):
     program = parse_program(_source(5), metadata=BENCH_METADATA)
     with Sandbox(SandboxConfig(max_resident_mb=0)) as sb:
         inputs = sb.put_inputs(ee, kp)
-        assert inputs.wire_id not in sb._resident
+        assert inputs.wire_id not in sb._worker.resident
         res = sb.evaluate_inputs(program, inputs, grasped)
-        assert inputs.wire_id not in sb._resident
+        assert inputs.wire_id not in sb._worker.resident
         _same(res, sb.evaluate(program, ee.reshape(-1, 3), kp.reshape(-1, K, 3), grasped))
 
 
@@ -192,14 +192,14 @@ def test_chunks_follow_the_tokenizer_lines(newline):
         "A = 1; B = 2", "", "def goal_a(end_effector, keypoints):", '    """Doc."""',
         "    s = '''x\fy'''", "    return A + B + len(s)", "C = (1,", "     2)", "",
     ])
-    mod = _parse.analyze(src)
+    mod = analyze(src)
     assert mod.error is None and mod.chunks is not None
     assert [first for first, _ in mod.chunks] == [1, 3, 7]
 
 
 def test_bad_def_is_not_sent_to_the_worker():
     src = "def goal_ok(end_effector, keypoints):\n    return 0.0\n\ndef goal_bad(end_effector, keypoints=open('x')):\n    return 1.0\n"
-    mod = _parse.analyze(src)
+    mod = analyze(src)
     assert mod.chunks is not None and all("open" not in text for _, text in mod.chunks)
 
 
@@ -223,8 +223,6 @@ def test_spatial_costs_equal_one_rollout_at_a_time():
 
 def _reference_cost(program, values, mask, rollout, errors) -> RolloutCost:
     """Eq. 2 written plainly, one constraint at a time."""
-    from pipeline.core.types import Violation
-
     per, viol, errs = {}, [], {}
     for c, name in enumerate(program.names):
         col, m = values[:, c], mask[:, c]

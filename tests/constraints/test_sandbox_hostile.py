@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.constraints import Sandbox, SandboxConfig, parse_program
-from pipeline.constraints.sandbox.host import _Compiled
+from pipeline.constraints.sandbox.compiled import CompiledProgram
 
 from .hostile_corpus import CORPUS
 
@@ -92,7 +92,7 @@ def test_worker_defends_without_the_validator(sandbox, tmp_path):
         f"    return np.load({str(marker)!r})\n"
     )
     program = parse_program(source)
-    comp = _Compiled("bypass", program.names, {}, None, source, "", ())
+    comp = CompiledProgram("bypass", program.names, {}, None, source, "", ())
     sandbox._compiled[comp.key] = comp
     sandbox._compiled_for = lambda p, c=comp: c  # the validator is bypassed for this program
     try:

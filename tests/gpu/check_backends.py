@@ -3,7 +3,7 @@
     python tests/gpu/check_backends.py               # on a GPU host: throughput of each backend
     python tests/gpu/check_backends.py --cpu-smoke   # tiny models on CPU: the code paths only
 
-The same as `emboalign-viz gpu-check`; see `emboalign_viz/gpu_check.py` and docs/models.md.
+The same as `emboalign-viz gpu-check`; see `emboalign_viz/bench/gpu.py` and docs/models.md.
 """
 
 from __future__ import annotations

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from emboalign_viz.bench import gpu as gpu_check
+
 SCRIPT = Path(__file__).with_name("check_backends.py")
 
 

@@ -44,8 +44,8 @@ def test_a_real_backend_loads_on_first_use_and_names_the_result(transformers, tm
 
 
 def test_the_choice_is_stored_and_a_reopened_session_uses_it(tmp_path):
-    from emboalign_viz.app.state import trial_from_session
-    from emboalign_viz.store.sessions import Session, SessionStore
+    from emboalign_viz.app.restore import trial_from_session
+    from emboalign_viz.store import Session, SessionStore
 
     choice = BackendChoice(tracking="cotracker3:/nowhere/co-tracker", vlm="openai:some-model")
     session = SessionStore(tmp_path).create(SMALL, "stack", task="stack")

@@ -10,13 +10,10 @@ import textwrap
 import numpy as np
 import pytest
 
-from pipeline.depth.depth_anything import (
-    DepthAnythingConfig,
-    DepthAnythingV2Depth,
-    ExternalDepthConfig,
-    ExternalVideoDepth,
+from pipeline.depth.depth_anything import DepthAnythingConfig, DepthAnythingV2Depth, da_input_size
+from pipeline.depth.command import ExternalDepthConfig, ExternalVideoDepth
+from pipeline.depth.calibration import (
     calibrate_inverse_depth,
-    da_input_size,
     inverse_to_depth,
     inverse_video_to_depth,
     robust_line,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.core.geometry import invert_pose, is_rotation, make_pose, rotvec_to_matrix, transform_points
-from pipeline.grasp.embedded import GraspError
+from pipeline.grasp.base import GraspError
 from pipeline.grasp.contact_graspnet import (
     CGN_GRIPPER_DEPTH,
     ContactGraspNetAdapter,

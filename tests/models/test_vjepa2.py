@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pipeline.plausibility.eq3 import EmbeddedPlausibility, EmbeddedPlausibilityConfig
+from pipeline.plausibility.embedded import EmbeddedPlausibility, EmbeddedPlausibilityConfig
 from pipeline.core.types import Rollout, RolloutSet
 from pipeline.plausibility.vjepa2 import (
     DEFAULT_CHECKPOINT,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import socket
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -12,12 +13,16 @@ import cv2
 import numpy as np
 import pytest
 
+from emboalign_viz.runner import SessionRecorder
+from emboalign_viz.store.sessions import SessionStore
+from pipeline.constraints import check_program, parse_program
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
-from pipeline.rollouts.base import VlmAnswer
+from pipeline.constraints.base import VlmAnswer
 from pipeline.graph.trial import Trial
 from pipeline.core.types import Camera, Keypoints, Observation
-from pipeline.constraints.openai import OpenAIChatConfig, OpenAIChatVLM, VlmError, build_prompt, extract_program
+from pipeline.constraints.openai import OpenAIChatConfig, OpenAIChatVLM, VlmError
+from pipeline.constraints.prompt import EXAMPLE_PROGRAM, build_prompt, extract_program
 
 KEY = "sk-test-0123456789abcdef"
 MODEL = "test-vlm-7b"
@@ -235,8 +240,6 @@ def test_a_server_that_never_answers_times_out(server):
 
 def test_unreachable_server():
     obs, kp = scene()
-    import socket
-
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
@@ -255,8 +258,6 @@ def test_a_program_that_fails_to_compile_keeps_per_constraint_errors(server):
     assert len(errs) == 1 and errs[0].startswith("stage1_subgoal_constraint1:") and "imports are not allowed" in errs[0]
     (ev,) = ans.metadata["eval_errors"]
     assert "stage1_path_constraint1" in ev and "IndexError" in ev
-    from pipeline.constraints import parse_program
-
     prog = parse_program(ans.source)
     by = {c.name: c.error for c in prog.constraints}
     assert "imports are not allowed" in by["stage1_subgoal_constraint1"]
@@ -322,21 +323,15 @@ def test_through_the_stage_graph_on_the_embedded_tabletop(server):
 
 
 def test_the_prompt_example_is_a_valid_program():
-    from pipeline.constraints import check_program, parse_program
-    from pipeline.constraints.openai import _EXAMPLE
-
-    prog = parse_program(_EXAMPLE)
+    prog = parse_program(EXAMPLE_PROGRAM)
     assert prog.program_error is None and all(c.error is None for c in prog.constraints)
     assert [c.scope for c in prog.constraints] == ["goal", "goal", "path", "path"]
-    report = check_program(_EXAMPLE + "\n", np.random.default_rng(1).normal(size=(9, 3)))
+    report = check_program(EXAMPLE_PROGRAM + "\n", np.random.default_rng(1).normal(size=(9, 3)))
     assert report.ok, report.format_text()
 
 
 def test_the_exchange_is_stored_in_the_session(server, tmp_path):
     """What was asked and answered lands beside the program version (vlm/vN/), never the API key."""
-    from emboalign_viz.runner import SessionRecorder
-    from emboalign_viz.store.sessions import SessionStore
-
     cfg = PipelineConfig(task="stack", seed=0, n_rollouts=3, n_frames=12)
     session = SessionStore(tmp_path).create(cfg, "stack", task="stack")
     trial = Trial(cfg)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.selection.spatial import HELD, SEEN, VANISHED, complete_tracks
+from pipeline.depth.completion import HELD, SEEN, VANISHED, complete_tracks
 from pipeline.core.types import Camera, DepthFit, Track2D, Track3D
 
 

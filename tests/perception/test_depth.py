@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.depth.lifting import EmbeddedDepth, EmbeddedDepthConfig, backproject, fit_affine, lift, project, sample_depth
+from pipeline.depth.lifting import backproject, fit_affine, lift, project, sample_depth
+from pipeline.depth.embedded import EmbeddedDepth, EmbeddedDepthConfig
 from pipeline.core.types import Rollout, Track2D
 from tests.perception import _synth as S
 

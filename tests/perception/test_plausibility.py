@@ -5,12 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.plausibility.eq3 import (
+from pipeline.plausibility.eq3 import cosine_discrepancy, s_vis_from_latents
+from pipeline.plausibility.embedded import (
     EmbeddedPlausibility,
     EmbeddedPlausibilityConfig,
-    cosine_discrepancy,
     linear_extrapolation_weights,
-    s_vis_from_latents,
 )
 from tests.perception import _synth as S
 

@@ -10,14 +10,8 @@ import numpy as np
 import pytest
 
 from pipeline.robot.client import DobotAlarm, DobotClient, DobotConnectionError, DobotError, DobotTimeout
-from pipeline.robot.protocol import (
-    FEEDBACK_SIZE,
-    DobotNotTcpMode,
-    DobotProtocolError,
-    Feedback,
-    pack_feedback,
-)
-
+from pipeline.robot.feedback import FEEDBACK_SIZE, Feedback, pack_feedback
+from pipeline.robot.protocol import DobotNotTcpMode, DobotProtocolError
 from pipeline.robot.simulator import SimController
 
 from .helpers import FakeController, free_host, read_request

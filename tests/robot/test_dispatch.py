@@ -14,15 +14,9 @@ import numpy as np
 import pytest
 
 from pipeline.core.config import PipelineConfig
+from pipeline.execute import execution_from_dispatch
 from pipeline.robot.client import DobotClient
-from pipeline.robot.dispatch import (
-    DispatchConfig,
-    Dispatcher,
-    dry_run_frames,
-    execution_from_dispatch,
-    prepare,
-    prepare_poses,
-)
+from pipeline.robot.dispatch import DispatchConfig, Dispatcher, dry_run_frames, prepare, prepare_poses
 from pipeline.robot.model import Nova2Model
 from pipeline.robot.plan import PlanConfig
 from pipeline.robot.protocol import parse_request
@@ -82,8 +76,8 @@ def session_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def trial(session_dir):
-    from emboalign_viz.app.state import trial_from_session
-    from emboalign_viz.store.sessions import Session
+    from emboalign_viz.app.restore import trial_from_session
+    from emboalign_viz.store import Session
 
     t = trial_from_session(Session.load(session_dir))
     yield t
@@ -252,7 +246,7 @@ def test_tracking_deviation_stops_the_arm(host, model):
 
 def test_dispatch_cli_on_a_stored_session(session_dir, sim, capsys, monkeypatch):
     from emboalign_viz.cli.main import main
-    from emboalign_viz.store.sessions import Session
+    from emboalign_viz.store import Session
     from pipeline.robot import dispatch as dp
 
     monkeypatch.setattr(dp, "DispatchConfig", lambda: TOLERANT)  # see FAST

@@ -14,10 +14,12 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from pipeline.robot.client import DobotClient
+from pipeline.robot.codes import RobotMode
 from pipeline.robot.dispatch import DispatchConfig, Dispatcher, prepare_poses
+from pipeline.robot.feedback import Feedback
 from pipeline.robot.model import LINK_NAMES, Q_MAX, Q_MIN, QD_MAX, Nova2Model
 from pipeline.robot.plan import PlanConfig
-from pipeline.robot.protocol import Feedback, RobotMode, parse_request
+from pipeline.robot.protocol import parse_request
 from pipeline.robot.simulator import HOME_Q_RAD, SimController
 
 from .helpers import free_host

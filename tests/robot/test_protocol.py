@@ -9,28 +9,32 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.robot.protocol import (
+from pipeline.robot.codes import (
     ALARMS,
     ERROR_MEANINGS,
+    ROBOT_MODES,
+    RobotMode,
+    error_meaning,
+    joint_limit_alarm,
+    overspeed_alarm,
+    param_error,
+)
+from pipeline.robot.feedback import (
     FEEDBACK_DTYPE,
     FEEDBACK_SIZE,
     FEEDBACK_TEST_VALUE,
-    ROBOT_MODES,
+    Feedback,
+    find_packet_start,
+    pack_feedback,
+    parse_feedback,
+)
+from pipeline.robot.protocol import (
     DobotNotTcpMode,
     DobotProtocolError,
-    Feedback,
     Reply,
     RequestFramer,
-    RobotMode,
-    error_meaning,
-    find_packet_start,
     format_reply,
     format_request,
-    joint_limit_alarm,
-    overspeed_alarm,
-    pack_feedback,
-    param_error,
-    parse_feedback,
     parse_number_list,
     parse_reply,
     parse_request,

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from pipeline.robot.client import DobotClient
+from pipeline.robot.feedback import FEEDBACK_SIZE, parse_feedback
 from pipeline.robot.model import QD_MAX
-from pipeline.robot.protocol import FEEDBACK_SIZE, parse_feedback, parse_reply
+from pipeline.robot.protocol import parse_reply
 from pipeline.robot.simulator import HOME_Q_RAD, SimController, robot_sim_main
 
 from .helpers import free_host

@@ -3,7 +3,7 @@
 The client below is written here from the documented behaviour, not copied: one `recv(1024)` per
 reply with no framing, the feedback read with `recv(144000)` plus the length and test-value checks,
 `{:f}` floats, the fixed ports only. It uses struct at the published offsets, independent of
-pipeline.robot.protocol.
+pipeline.robot.protocol and pipeline.robot.feedback.
 """
 
 from __future__ import annotations

@@ -44,7 +44,7 @@ def test_masks_from_sam_prompts(scene, tmp_path):
     result = import_scene(rgb=scene.rgb, depth=scene.depth_png, intrinsics=scene.K_txt, extrinsics=scene.T_txt,
                           instruction="stack the blocks", sam_prompts=prompts, store=tmp_path / "store",
                           sam_model=_tiny_sam())
-    from emboalign_viz.store.sessions import Session
+    from emboalign_viz.store import Session
 
     session = Session.load(result["session"])
     obs = session.load_output("observation")

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from emboalign_viz.app.state import trial_from_session
+from emboalign_viz.app.restore import trial_from_session
 from emboalign_viz.cli.main import main
 from emboalign_viz.cli.imports import import_scene
-from emboalign_viz.store.sessions import Session, validate_session
+from emboalign_viz.store import Session, validate_session
 from pipeline.observation.files import SceneImportError
 
 
@@ -56,7 +56,7 @@ def test_camera_framed_import_without_extrinsics(scene, tmp_path):
     obs = session.load_output("observation")
     assert np.array_equal(obs.camera.T_world_cam, np.eye(4)) and np.array_equal(obs.depth, scene.obs.depth)
     # Inspectable, not dispatchable: the robot pre-flight's calibration check refuses it.
-    from emboalign_viz.cli.dispatch import session_calibrated
+    from emboalign_viz.app.restore import session_calibrated
 
     trial = trial_from_session(session)
     try:
@@ -158,7 +158,7 @@ def test_an_imported_session_in_the_app_runs_all_and_every_panel_draws(scene, ro
     import viser
 
     from emboalign_viz.app.server import serve
-    from emboalign_viz.cli.app import open_state
+    from emboalign_viz.app.opening import open_state
 
     videos, depth = rollout_files
     res = import_scene(**_args(scene, tmp_path, extrinsics=scene.T_txt, masks=scene.masks, rollouts=videos,

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import zipfile
 
 import numpy as np
 import pytest
 
-import emboalign_viz.store.sessions as store_mod
-from emboalign_viz.store.schema import SessionError
-from emboalign_viz.store.sessions import SessionStore, atomic_write, atomic_write_json, validate_main, validate_session
+import emboalign_viz.store.values as values_mod
+from emboalign_viz.store import SessionError, SessionStore, validate_main, validate_session
+from emboalign_viz.store.atomic import atomic_write, atomic_write_json
 from pipeline.core.config import PipelineConfig
 from tests.store import synthetic as S
 
@@ -59,7 +60,7 @@ def test_a_failing_serializer_leaves_the_session_as_it_was(session, monkeypatch)
     def crash(arrays):
         raise OSError("no space left")
 
-    monkeypatch.setattr(store_mod, "_npz_bytes", crash)
+    monkeypatch.setattr(values_mod, "npz_bytes", crash)
     with pytest.raises(OSError):
         session.save_output("keypoints", S.keypoints())
     assert (session.path / "manifest.json").read_bytes() == before
@@ -178,8 +179,6 @@ def test_session_ids_and_env_default(tmp_path, monkeypatch):
     monkeypatch.setenv("EMBOALIGN_SESSIONS", str(tmp_path / "env-store"))
     s = SessionStore().create(PipelineConfig(task="place-securely", seed=4), "x", task="place-securely")
     assert s.path.parent == tmp_path / "env-store"
-    import re
-
     assert re.fullmatch(r"\d{8}-\d{6}-place-securely-s4-[0-9a-f]{4}", s.session_id)
     imported = SessionStore(tmp_path / "b").create(None, "scene from disk")
     assert "-scene-s0-" in imported.session_id and imported.manifest["task"] is None

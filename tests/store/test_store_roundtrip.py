@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import pipeline.core.types as t
+from emboalign_viz.store import SessionStore, validate_session
 from emboalign_viz.store.codec import encode, fingerprint, outputs_equal
-from emboalign_viz.store.sessions import SessionStore, validate_session
 from pipeline.core.config import PipelineConfig
 from pipeline.core.video import decode_mp4, encode_mp4
 from tests.store import synthetic as S

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from pipeline.core.geometry import is_rotation
-from pipeline.grasp.embedded import AntipodalConfig, AntipodalGrasp, GraspError, estimate_normals, object_points
+from pipeline.grasp.embedded import AntipodalConfig, AntipodalGrasp, estimate_normals
+from pipeline.grasp.base import GraspError, object_points
 from pipeline.core.types import Camera, Observation
 
 

@@ -1,4 +1,4 @@
-"""Eq. 6: the solver reduces constraint cost, stays near xi0, records every iterate, matches the FD baseline."""
+"""Eq. 6: the solver reduces constraint cost, stays near xi0, records every iterate; both strategies agree."""
 
 import threading
 from dataclasses import replace
@@ -6,18 +6,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from emboalign_viz.bench.optimize import CountingEvaluator, bench_problem
 from pipeline.core.config import OptimizeConfig
 from pipeline.core.context import Cancelled, StageContext
 from pipeline.core.geometry import make_pose, transform_points
-from pipeline.optimize.solver import (
-    CountingEvaluator,
-    baseline_slsqp,
-    bench_optimize,
-    bench_problem,
-    heuristic_trajectory,
-    optimize,
-)
 from pipeline.core.types import Grasp, Trajectory
+from pipeline.optimize import heuristic_trajectory, optimize
 
 TARGET = np.array([0.45, 0.10, 0.08])
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # x closing, z approach pointing down
@@ -101,24 +95,6 @@ def test_every_iterate_is_recorded_from_xi0():
     assert len(progress) >= trace.nit
 
 
-def test_matches_the_finite_difference_baseline():
-    p = bench_problem(T=10)
-    cfg = OptimizeConfig()
-    args = (p["xi0"], p["keypoints"], p["grasped"], p["evaluator"], p["mask"])
-    _, trace = optimize(*args, p["names"], cfg)
-    res, base_obj = baseline_slsqp(*args, cfg)
-    assert trace.objective[-1] < trace.objective[0]
-    assert trace.objective[-1] <= base_obj * 1.01
-
-
-def test_bench_reports_both_solvers():
-    out = bench_optimize(T=12)
-    assert out["T"] == 12 and out["constraints"] == 6
-    assert out["ours_obj"] <= out["baseline_obj"] * 1.01
-    assert out["ours"]["evaluator_calls"] < out["baseline"]["evaluator_calls"]
-    assert {"speedup", "ours_s", "baseline_s"} <= set(out)
-
-
 def test_cancel_and_errors():
     xi0, kp, g, ev, mask, names = _problem()
     ctx = StageContext(cancel_event=threading.Event())
@@ -169,35 +145,6 @@ def test_constraints_only_ablation_from_the_heuristic_start():
     xi0, kp, g, ev, mask, names = _problem()
     grasp = Grasp(xi0.T_world_ee[0], 0.04, 1.0, "block", np.zeros((2, 3)), 1, "test")
     start = heuristic_trajectory(grasp, 10)
-    traj, trace = optimize(start, kp, g, ev, mask, names, replace(OptimizeConfig(), lam=1e-3))
+    traj, _ = optimize(start, kp, g, ev, mask, names, replace(OptimizeConfig(), lam=1e-3))
     # a penalty, not a hard constraint: the residual excess is about lam * displacement
     assert np.linalg.norm(_final_keypoint(traj, start, kp) - TARGET) < 0.0105
-
-
-def test_bench_program_matches_the_numpy_evaluator():
-    from pipeline.optimize.solver import BENCH_NAMES, BENCH_PROGRAM, bench_evaluator
-
-    ns = {"np": np}
-    exec(BENCH_PROGRAM, ns)  # trusted test code; the app runs programs only in the sandbox
-    rng = np.random.default_rng(0)
-    ee, kp = rng.normal(size=(5, 3)) * 0.1, rng.normal(size=(5, 8, 3)) * 0.1
-    per_config = np.array([[ns[n](ee[b], kp[b]) for n in BENCH_NAMES] for b in range(5)])
-    np.testing.assert_allclose(per_config, bench_evaluator(ee, kp), atol=1e-15)
-
-
-def test_bench_with_an_evaluator_factory():
-    try:
-        from pipeline.constraints import parse_program  # noqa: F401
-    except ImportError:
-        pytest.skip("pipeline.constraints.parse_program is not available yet")
-    from pipeline.optimize.solver import bench_evaluator
-
-    seen = []
-
-    def factory(program, grasped):
-        seen.append((program.names, grasped.sum()))
-        return bench_evaluator
-
-    out = bench_optimize(T=8, evaluator_factory=factory)
-    assert seen and seen[0][1] == 4
-    assert out["ours_obj"] <= out["baseline_obj"] * 1.01

@@ -23,6 +23,8 @@ from emboalign_viz.store.annotations import (
     AnnotationError,
     AnnotationStore,
 )
+from emboalign_viz.store import SessionStore
+from emboalign_viz.app.opening import open_state
 from emboalign_viz.app.state import AppState
 
 NONE = "–"
@@ -83,8 +85,6 @@ def verdicts_markdown(machine: list[dict], current: dict[str, Annotation]) -> st
 
 def open_in_app(app, path: Path) -> None:
     """Open a stored session in the running app (every browser switches to it)."""
-    from emboalign_viz.cli.app import open_state
-
     app.open_state(open_state(path))
 
 
@@ -179,8 +179,6 @@ class AnnotatePanel:
         if self.store is None:
             self._say("this session is not stored, so there is no store to look in")
             return None
-        from emboalign_viz.store.sessions import SessionStore
-
         rows = SessionStore(self.store.root).list()
         author = self.author.value.strip() if self.only_mine.value else None
         if self.only_mine.value and not author:
@@ -267,5 +265,6 @@ class AnnotatePanel:
             self._updating = False
 
     def remove(self) -> None:
+        """Take the tab's folders off the page."""
         for f in (self.folder, self.labels_folder, self.verdicts_folder, self.next_folder):
             f.remove()

@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 import viser
 
+from pipeline.constraints import scope_mask, stage_windows
 from pipeline.core.types import ConstraintProgram, ConstraintSpec
 
 from emboalign_viz.app.state import AppState
@@ -49,8 +50,6 @@ def _fmt(x: float | None) -> str:
 
 def scope_text(spec: ConstraintSpec, program: ConstraintProgram, T: int, mode: str) -> str:
     """e.g. 'goal of stage 1 → t = 23 (scoped)' or 'path of stage 1 → every t (uniform mode)'."""
-    from pipeline.constraints import stage_windows
-
     kind = "goal" if spec.scope == "goal" else ("path" if spec.scope == "path" else spec.scope)
     head = f"{kind} of stage {spec.stage}"
     if mode == "uniform" or spec.scope == "uniform":
@@ -115,6 +114,7 @@ def costs_markdown(state: AppState, before: tuple[dict[int, str], dict[int, floa
 
 
 def versions_markdown(programs: list[ConstraintProgram], active: ConstraintProgram | None) -> str:
+    """Every program version, newest first, with its origin, parent, disabled constraints and errors."""
     lines = ["| version | origin | from | off | errors |", "|---|---|---|---|---|"]
     for p in reversed(programs):
         off = ", ".join(c.name for c in p.constraints if not c.enabled) or "–"
@@ -216,6 +216,7 @@ class ConstraintsPanel:
         return ok, msg
 
     def reset_editor(self) -> None:
+        """Put the active program, eps and lambda back into the editor (drops the draft)."""
         prog = self.state.trial.program
         with self._lock:
             self._synced_source = prog.source if prog is not None else ""
@@ -332,6 +333,7 @@ class ConstraintsPanel:
         self.redraw_plot()
 
     def redraw_diff(self) -> None:
+        """Show the diff the dropdown asks for: against the previous, the original or the draft."""
         st = self.state
         prog = st.trial.program
         target = self.diff_pick.value
@@ -394,8 +396,6 @@ class ConstraintsPanel:
             err = errors.get(name) or errors.get("*")
             if err:
                 notes.append(f"{label}: {_md(err)}")
-        from pipeline.constraints import scope_mask
-
         T = st.n_frames()
         spec = prog.constraints[c]
         scope = scope_text(spec, prog, T, st.trial.config.scope_mode)
@@ -413,6 +413,7 @@ class ConstraintsPanel:
         return labels, arrays, "  \n".join(words + notes)
 
     def redraw_plot(self) -> None:
+        """Redraw the picked constraint's violation plot along this browser's rollout."""
         with self._lock:
             labels, arrays, words = self.plot_series()
             self.plot_text.content = words
@@ -441,5 +442,6 @@ class ConstraintsPanel:
                 self.plot.data = tuple(data)
 
     def remove(self) -> None:
+        """Take the tab's folders off the page."""
         for f in (self.folder, self.list_folder, self.costs_folder, self.plot_folder, self.diff_folder):
             f.remove()

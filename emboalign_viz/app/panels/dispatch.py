@@ -18,6 +18,7 @@ import numpy as np
 import viser
 
 from pipeline.core.geometry import matrix_to_quat_wxyz
+from pipeline.robot.dispatch import dry_run_frames, scene_cloud
 
 from emboalign_viz.app.state import AppState
 from emboalign_viz.app.robot_link import SOURCES, RobotLink
@@ -44,6 +45,7 @@ class RobotScene:
         self.q: np.ndarray | None = None
 
     def show(self, q: np.ndarray) -> None:
+        """Pose every link frame at the joint angles `q` (rad)."""
         poses = self.model.link_poses(np.asarray(q, dtype=np.float64))
         for name, fr in self._frames.items():
             T = poses[name]
@@ -52,15 +54,18 @@ class RobotScene:
         self.q = np.asarray(q, dtype=np.float64).copy()
 
     def set_visible(self, visible: bool) -> None:
+        """Show or hide the whole arm."""
         for fr in self._frames.values():
             fr.visible = visible
 
     def remove(self) -> None:
+        """Take the arm off the scene."""
         for fr in self._frames.values():
             fr.remove()
 
 
 def preflight_markdown(prepared) -> str:
+    """The pre-flight checks of a prepared trial as a table (a hint when there is no plan)."""
     if prepared is None:
         return "_no plan yet: press **Pre-flight**_"
     pf = prepared.preflight
@@ -74,6 +79,7 @@ def preflight_markdown(prepared) -> str:
 
 
 def status_markdown(st, client_id: int) -> str:
+    """The link's live state (holder, mode, joints, errors, dispatch progress) for one browser."""
     if not st.connected:
         return "_not connected_ · connect to a controller, or start the simulated one"
     holder = ("**this browser**" if st.holder == client_id else f"another browser (#{st.holder})")
@@ -154,10 +160,12 @@ class DispatchPanel:
     # ---- actions ------------------------------------------------------------------------------
 
     def connect(self) -> bool:
+        """Connect to the controller typed in the panel; this browser then holds the robot."""
         return self._say(*self.link.connect(self.client_id, self.host.value.strip(), int(self.dash_port.value),
                                             int(self.fb_port.value), kind=self.kind.value))
 
     def run_preflight(self) -> bool:
+        """Plan the trial from the robot's joints and show the pre-flight; True if it passed."""
         try:
             prepared = self.link.prepare()
         except Exception as e:
@@ -168,8 +176,6 @@ class DispatchPanel:
 
     def dry_run(self, fps: float = DRY_RUN_FPS, block: bool = False) -> bool:
         """Move this browser's ghost arm along the plan (press again to stop)."""
-        from pipeline.robot.dispatch import dry_run_frames
-
         if self._dry_thread is not None and self._dry_thread.is_alive():
             self._dry_stop.set()
             return self._say(True, "dry run stopped")
@@ -220,6 +226,7 @@ class DispatchPanel:
         return True
 
     def send(self) -> bool:
+        """Send the prepared trial (the confirmation dialog closes first)."""
         self._close_modal()
         return self._say(*self.link.dispatch(self.client_id, self.token.value))
 
@@ -251,6 +258,7 @@ class DispatchPanel:
         self.update()
 
     def update(self) -> None:
+        """Redraw the status and enable only the buttons this browser may press now."""
         st = self.link.status()
         self.status.content = status_markdown(st, self.client_id)
         mine = st.holder == self.client_id
@@ -273,6 +281,7 @@ class DispatchPanel:
             self.calibration.visible = True
 
     def remove(self) -> None:
+        """Stop a dry run and take the tab and its scene objects off the page."""
         self._unsubscribe()
         self._dry_stop.set()
         self._close_modal()
@@ -301,8 +310,6 @@ class LiveRobot:
             st = self.link._state()
             if st is None or st.output("observation") is None:
                 return
-            from pipeline.robot.dispatch import scene_cloud
-
             pts, grasped = scene_cloud(st.output("observation"), f.object_name)
             if self._object is not None:
                 self._object[1].remove()
@@ -330,6 +337,7 @@ class LiveRobot:
             self.robot.show(q)
 
     def remove(self) -> None:
+        """Take the live arm and the grasped object off the scene."""
         self._unsubscribe()
         if self.robot is not None:
             self.robot.remove()

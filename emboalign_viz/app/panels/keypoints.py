@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import viser
 
+from pipeline.core.geometry import matrix_to_quat_wxyz
 from pipeline.core.types import STAGE_TITLES, STAGES, Keypoints, Observation
 
 from pipeline.keypoints import edits as ke
@@ -63,6 +64,7 @@ def crowded_markdown(kp: Keypoints) -> str:
 
 
 def keypoints_table(kp: Keypoints) -> str:
+    """The keypoints as a markdown table (⚠ marks a crowded keypoint)."""
     crowded = {k for pair in kp.crowded for k in pair}
     lines = ["| # | object | kind | u, v (px) | x, y, z (m) |", "|---|---|---|---|---|"]
     for k in range(kp.count):
@@ -74,6 +76,7 @@ def keypoints_table(kp: Keypoints) -> str:
 
 
 def option_label(kp: Keypoints, k: int) -> str:
+    """The dropdown label of keypoint k."""
     return f"{k} · {kp.object_names[k]}"
 
 
@@ -169,24 +172,29 @@ class KeypointsPanel:
         return True
 
     def move(self, index: int | None, u: float, v: float) -> bool:
+        """Move keypoint `index` to pixel (u, v); a new keypoints version."""
         if index is None:
             return self._say("pick the keypoint to move")
         return self.edit(f"moved {index} to ({u:g}, {v:g})", lambda o, k: ke.move_keypoint(o, k, index, u, v))
 
     def add(self, u: float, v: float) -> bool:
+        """Add a keypoint at pixel (u, v); a new keypoints version."""
         return self.edit(f"added at ({u:g}, {v:g})", lambda o, k: ke.add_keypoint(o, k, u, v))
 
     def delete(self, index: int | None) -> bool:
+        """Delete keypoint `index`; a new keypoints version."""
         if index is None:
             return self._say("pick the keypoint to delete")
         return self.edit(f"deleted {index}", lambda o, k: ke.delete_keypoint(o, k, index))
 
     def swap(self, i: int | None, j: int) -> bool:
+        """Swap the numbers of keypoints i and j; a new keypoints version."""
         if i is None:
             return self._say("pick the keypoint to renumber")
         return self.edit(f"swapped {i} and {j}", lambda o, k: ke.swap_keypoints(o, k, i, j))
 
     def reorder_text(self, text: str) -> bool:
+        """Renumber the keypoints in the order typed (e.g. "2, 0, 1"); a new keypoints version."""
         kp = self.state.output("keypoints")
         if kp is None:
             return self._say("keypoints have not run yet")
@@ -247,8 +255,6 @@ class KeypointsPanel:
             return
         plane = camera_image_plane(obs.camera, self.PICK_DEPTH_M)
         self._plane = plane
-        from pipeline.core.geometry import matrix_to_quat_wxyz
-
         handle = self._scene.add_image(
             self._pick_name, self._pick_picture(), render_width=plane.render_width,
             render_height=plane.render_height, format="jpeg",
@@ -340,6 +346,7 @@ class KeypointsPanel:
         return "\n".join(lines) + "\n\nEvery version stays in the session folder (`keypoints/vN`)."
 
     def remove(self) -> None:
+        """Take the tab's folders and the pick plane off the page."""
         if self._pick_handle is not None:
             self._pick_handle.remove()
         self.folder.remove()

@@ -123,6 +123,7 @@ class OptimizerPanel:
 
     @property
     def count(self) -> int:
+        """How many optimizer iterates the last result holds (0 before Optimize ran)."""
         return 0 if self._result is None else int(len(self._result.trace.objective))
 
     def update(self) -> None:
@@ -264,6 +265,7 @@ class OptimizerPanel:
                 h.visible = False
 
     def remove(self) -> None:
+        """Take the tab and its scene objects off the page."""
         self.folder.remove()
         for h in (self.line, self.frames, self.label):
             if h is not None:

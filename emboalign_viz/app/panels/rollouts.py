@@ -14,8 +14,10 @@ import cv2
 import numpy as np
 import viser
 
-from pipeline.selection.eq5 import format_runs
 from pipeline.core.types import Grasp, RolloutCost, Track2D, Track3D
+from pipeline.retarget.rigid import retarget
+from pipeline.selection.eq5 import format_runs
+from pipeline.selection.spatial import grasped_mask
 
 from emboalign_viz.app.state import AppState
 
@@ -59,6 +61,7 @@ def rollout_rows(state: AppState) -> list[RolloutRow]:
 
 
 def option_label(row: RolloutRow) -> str:
+    """The gallery dropdown label of a rollout: its index, rank and status."""
     rank = "" if row.rank is None else f" · rank {row.rank}"
     return f"rollout {row.rollout}{rank} · {row.status}"
 
@@ -71,6 +74,7 @@ def violation_timesteps(cost: RolloutCost | None) -> dict[str, tuple[int, ...]]:
 
 
 def violated_at(cost: RolloutCost | None, t: int) -> list[str]:
+    """The names of the constraints a rollout violates at frame t."""
     return [name for name, ts in violation_timesteps(cost).items() if t in ts]
 
 
@@ -148,8 +152,6 @@ def residual_map_image(residual: np.ndarray, vmax: float | None = None) -> np.nd
 
 def rigid_fit_residual(track3d: Track3D, object_kp: np.ndarray) -> np.ndarray:
     """(T,) per-frame rigid-fit RMS residual (metres) of the grasped object's keypoints; inf if unfittable."""
-    from pipeline.retarget.rigid import retarget
-
     identity = Grasp(T_world_grasp=np.eye(4), width=0.0, quality=0.0, object_name="", contacts=np.zeros((2, 3)),
                      candidates=0, backend="")
     return np.asarray(retarget(track3d, np.asarray(object_kp, dtype=bool), identity).fit_residual)
@@ -368,8 +370,6 @@ class RolloutsPanel:
         kp = self.state.trial.outputs.get("keypoints")
         if tr3 is None or prog is None or kp is None:
             return None
-        from pipeline.selection.spatial import grasped_mask
-
         try:
             self._rigid[i] = rigid_fit_residual(tr3, grasped_mask(prog, kp.instance_ids))
         except ValueError:
@@ -377,5 +377,6 @@ class RolloutsPanel:
         return self._rigid[i]
 
     def remove(self) -> None:
+        """Take the tab's folders off the page."""
         self.folder.remove()
         self.evidence_folder.remove()

@@ -45,6 +45,7 @@ KEY_NAMES = {"space": "Space", "arrowright": "→", "arrowleft": "←", "arrowup
 
 
 def help_markdown() -> str:
+    """The keyboard shortcuts as a markdown table."""
     lines = ["| key | action |", "|---|---|"]
     lines += [f"| **{KEY_NAMES.get(k, k)}** | {label}: {d} |" for label, k, d in SHORTCUTS]
     lines.append("\nAlso in the command palette (Ctrl/Cmd + K).")
@@ -53,7 +54,7 @@ def help_markdown() -> str:
 
 def observation_cloud(obs: Observation) -> tuple[np.ndarray, np.ndarray]:
     """Every valid depth pixel of the observation in the world frame, with its RGB colour."""
-    from emboalign_viz.rerun_log import backproject_depth
+    from emboalign_viz.rerun_log import backproject_depth  # heavy: rerun_log loads rerun
 
     pts, idx = backproject_depth(obs.depth, obs.camera, max_points=obs.depth.size)
     colors = obs.rgb.reshape(-1, 3)[idx]
@@ -276,6 +277,7 @@ class ClientScene:
         return self.state.output("retarget")
 
     def remove(self) -> None:
+        """Take this browser's scene objects off the scene."""
         for h in (self.tracks, self.now, self.gripper, self.gripper_frame):
             if h is not None:
                 try:
@@ -339,6 +341,7 @@ class TimeControls:
             self.set_frame(int(self.slider.value))
 
     def set_frame(self, t: int) -> None:
+        """Show frame `t` (clipped to the rollout) in this browser."""
         cs = self.state.client(self.client_id)
         n = self.state.n_frames()
         t = int(np.clip(t, 0, n - 1))
@@ -355,10 +358,12 @@ class TimeControls:
             self._on_frame(t)
 
     def step(self, d: int) -> None:
+        """Step `d` frames, wrapping around at either end."""
         cs = self.state.client(self.client_id)
         self.set_frame((cs.frame + d) % self.state.n_frames())
 
     def toggle_play(self) -> None:
+        """Start or pause playback in this browser."""
         cs = self.state.client(self.client_id)
         cs.playing = not cs.playing
         cs.frame_accum = 0.0
@@ -366,6 +371,7 @@ class TimeControls:
         self.play_button.icon = viser.Icon.PLAYER_PAUSE if cs.playing else viser.Icon.PLAYER_PLAY
 
     def set_speed(self, speed: float) -> None:
+        """Set the playback speed to the nearest of SPEEDS."""
         speed = min(SPEEDS, key=lambda s: abs(s - speed))
         self.state.client(self.client_id).speed = speed
         self.speed_text.content = f"speed **{speed:g}x**"
@@ -382,6 +388,7 @@ class TimeControls:
             self.set_frame((cs.frame + steps) % self.state.n_frames())
 
     def show_help(self, client) -> None:
+        """Open the keyboard shortcuts dialog in `client` (or the server's GUI)."""
         gui = client.gui if client is not None else self.gui
         with gui.add_modal("Keyboard shortcuts") as modal:
             gui.add_markdown(help_markdown())
@@ -397,6 +404,7 @@ class TimeControls:
             self.set_frame(n - 1)
 
     def remove(self) -> None:
+        """Take the controls and their commands off the page."""
         self.folder.remove()
         for c in self.commands:
             c.remove()

@@ -45,6 +45,7 @@ def row_markdown(row: StageRow) -> str:
 
 
 def stages_markdown(rows: list[StageRow]) -> str:
+    """The stage bar as a markdown table, one row per stage."""
     lines = ["| stage | state | backend | note |", "|---|---|---|---|"]
     lines += [row_markdown(r) for r in rows]
     return "\n".join(lines)
@@ -83,6 +84,7 @@ class StageBar:
 
     @property
     def picked_stage(self) -> str:
+        """The stage whose title is picked in the dropdown."""
         title = self.stage_pick.value
         return next(s for s in STAGES if STAGE_TITLES[s] == title)
 
@@ -120,6 +122,7 @@ class StageBar:
             self.message.content = f"_error: {_md_escape(self.state.last_error)}_"
 
     def remove(self) -> None:
+        """Take the stage bar off the page."""
         self.folder.remove()
 
 

@@ -1,11 +1,10 @@
 """The sandbox: evaluates constraint programs in a worker process under resource limits.
 
-Why a process: signal timers only work on the main thread and a memory rlimit would cap the whole
-server (DESIGN.md section 4). The worker is a fresh interpreter (`python -I`, minimal environment),
-not a fork of a threaded server, and not a multiprocessing child either: those re-import the app's
-`__main__` on every respawn and exchange pickles in both directions; here only the trusted parent
-sends pickles (the input arrays follow them as raw bytes) and the worker answers with JSON plus raw
-float64 bytes.
+`Sandbox` is the host side: it validates and compiles each program again (`compiled.py`), sends it to
+the worker (`process.py`, which says why a process and how the wire works) together with the inputs
+or a reference to them, and collects one column of values per constraint. A batch that overruns its
+deadline kills the worker; the constraint that was running is blamed and a fresh worker finishes the
+rest.
 
 Resident inputs: `put_inputs` uploads rollouts once (when they are lifted) and returns a handle;
 `evaluate_inputs` / `rescore` then send only the program (loaded in the same round trip) and a
@@ -15,111 +14,23 @@ them again transparently on the next call.
 
 from __future__ import annotations
 
-import ast
 import dataclasses
-import hashlib
 import itertools
-import json
 import os
-import pickle
-import select
-import struct
-import subprocess
-import sys
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import asdict, dataclass
-from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from pipeline.core.types import ConstraintProgram
 
-from pipeline.constraints import cost as _cost
-from pipeline.constraints import parse as _parse
-from pipeline.constraints.sandbox import transform as _transform
-
-_HERE = Path(__file__).resolve().parent
-_BOOT = (
-    "import sys, json; cfg = json.loads(sys.argv[1]); sys.path[:0] = cfg['path']; "
-    "import worker; worker.main(cfg)"
-)
-
-
-@dataclass(frozen=True)
-class SandboxConfig:
-    """Limits of the sandbox worker."""
-
-    time_limit_s: float = 0.5  # deadline per batch (one round trip); overrun kills the worker
-    memory_mb: int = 512  # address space the program may add on top of the worker's baseline
-    max_recursion: int = 400  # Python frames
-    start_timeout_s: float = 30.0  # how long a (re)started worker may take to come up
-    verify_rows: int = 4  # rows on which a batched function is checked against the scalar one
-    max_programs: int = 32  # compiled program versions cached in the worker
-    max_resident_mb: int = 64  # resident inputs (`put_inputs`) the worker keeps, least recently used out
-    worker_stderr: bool = False  # pass the worker's stderr through (debugging)
-
-
-@dataclass(frozen=True)
-class EvalResult:
-    """Constraint values of one batch."""
-
-    values: np.ndarray  # (B, C) float64; nan where the constraint failed for that row
-    errors: dict[str, str]  # constraint name -> message (compile, run-time, time-out)
-    vectorized: bool  # every evaluated constraint ran in its batched form
-    names: tuple[str, ...] = ()  # (C,) column names, the program's constraints in order
-    per_constraint_vectorized: dict[str, bool] | None = None
-
+from pipeline.constraints.cost import scope_mask, spatial_costs
+from pipeline.constraints.sandbox.compiled import CompiledProgram, compile_program, source_key
+from pipeline.constraints.sandbox.process import WorkerDied, WorkerProcess, WorkerTimedOut
+from pipeline.constraints.sandbox.records import EvalResult, Rescore, ResidentInputs, SandboxConfig
 
 _INPUT_IDS = itertools.count(1)
-
-
-@dataclass(frozen=True, eq=False)
-class ResidentInputs:
-    """A handle on inputs uploaded once with `Sandbox.put_inputs` (read-only copies kept here).
-
-    `rollouts` and `timesteps` are set when the inputs were given as (N, T, ...) rollouts.
-    """
-
-    key: str  # a label (yours, or made up); the wire id below is unique per handle
-    ee: np.ndarray  # (B, 3) float64, read-only
-    keypoints: np.ndarray  # (B, K, 3) float64, read-only
-    rollouts: int | None = None
-    timesteps: int | None = None
-    wire_id: str = ""
-
-    @property
-    def rows(self) -> int:
-        return int(self.ee.shape[0])
-
-    @property
-    def num_keypoints(self) -> int:
-        return int(self.keypoints.shape[1])
-
-    @property
-    def nbytes(self) -> int:
-        return int(self.ee.nbytes + self.keypoints.nbytes)
-
-
-@dataclass(frozen=True)
-class Rescore:
-    """`Sandbox.rescore`: the raw evaluation and Eq. 2 of every rollout."""
-
-    result: EvalResult  # values (N*T, C)
-    costs: list  # list[RolloutCost], one per rollout
-    mask: np.ndarray  # (T, C) scope mask used
-
-
-def _grow_pipe(fd: int, size: int = 1 << 20) -> None:
-    """Fewer round trips for a batch of a few hundred kB (Linux F_SETPIPE_SZ; a no-op elsewhere)."""
-    try:
-        import fcntl
-
-        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), size)
-    except (ImportError, OSError):
-        pass
 
 
 def _check_shapes(ee: np.ndarray, keypoints: np.ndarray) -> None:
@@ -127,46 +38,6 @@ def _check_shapes(ee: np.ndarray, keypoints: np.ndarray) -> None:
         raise ValueError(f"Shape of ee should be (B, 3), got {ee.shape}.")
     if keypoints.ndim != 3 or keypoints.shape[2] != 3 or keypoints.shape[0] != ee.shape[0]:
         raise ValueError(f"Shape of keypoints should be (B, K, 3) with B = {ee.shape[0]}, got {keypoints.shape}.")
-
-
-class _Died(Exception):
-    pass
-
-
-class _TimedOut(Exception):
-    pass
-
-
-@dataclass
-class _Compiled:
-    key: str
-    names: tuple[str, ...]  # constraints that can run
-    errors: dict[str, str]  # constraints that cannot, with why
-    program_error: str | None
-    # The program text itself, or its top-level statements as (first line, text) chunks that the worker
-    # compiles (and caches) one by one; line numbers in messages are the user's either way.
-    scalar_source: str | tuple[tuple[int, str], ...]
-    batched_source: str | tuple[str, ...]  # the rewritten functions (see transform.py), whole or one def each
-    mutating: tuple[str, ...] = ()  # constraints that may write their inputs: they get copies
-
-
-def compile_program(source: str) -> _Compiled:
-    """Validate (again: never trust a ConstraintProgram's own fields) and build both forms."""
-    key = hashlib.sha256(source.encode("utf-8", "surrogatepass")).hexdigest()
-    program = _parse.parse_program(source)
-    mod = _parse.analyze(source)
-    errors = {c.name: f"{c.name}: {c.error}" for c in program.constraints if c.error}
-    names = tuple(c.name for c in program.constraints if not c.error)
-    if program.program_error or mod.tree is None:
-        return _Compiled(key, (), errors, program.program_error, "", "")
-    mutating = tuple(n for n in names if _parse.may_mutate(mod.functions, n))
-    funcs = [s for s in mod.tree.body if isinstance(s, ast.FunctionDef) and not mod.functions[s.name].error]
-    try:
-        batched = _transform.batched_parts(funcs, [mod.functions[f.name].text for f in funcs])
-    except Exception:  # noqa: BLE001 - no batched form: the worker loops
-        batched = ()
-    scalar = mod.chunks if mod.chunks is not None else source
-    return _Compiled(key, names, errors, None, scalar, batched, mutating)
 
 
 class Sandbox:
@@ -180,17 +51,11 @@ class Sandbox:
     def __init__(self, config: SandboxConfig | None = None):
         self.config = config or SandboxConfig()
         self._lock = threading.RLock()
-        self._proc: subprocess.Popen | None = None
-        self._buf = bytearray()
-        self._ready = False
-        self._loaded: set[str] = set()
-        self._resident: set[str] = set()  # wire ids of inputs the current worker holds
-        self._drops: list[str] = []  # wire ids to forget, sent with the next request
-        self._compiled: OrderedDict[str, _Compiled] = OrderedDict()
+        self._compiled: OrderedDict[str, CompiledProgram] = OrderedDict()
         self._hung: dict[tuple[str, str], str] = {}  # (key, name) -> error of an earlier overrun
         self._closed = False
         self.respawns = 0
-        self._spawn()
+        self._worker = WorkerProcess(self.config)
 
     # --- lifecycle
     def __enter__(self) -> "Sandbox":
@@ -203,116 +68,29 @@ class Sandbox:
         """Stop the worker."""
         with self._lock:
             self._closed = True
-            self._kill()
+            self._worker.kill()
 
     def __del__(self):  # best effort; close() is the API
         try:
-            self._kill()
+            self._worker.kill()
         except Exception:  # noqa: BLE001
             pass
 
-    def _spawn(self) -> None:
-        cfg = asdict(self.config) | {"path": [str(_HERE), str(Path(np.__file__).resolve().parents[1])]}
-        env = {
-            "PATH": os.environ.get("PATH", "/usr/bin:/bin"),
-            "OPENBLAS_NUM_THREADS": "1",
-            "OMP_NUM_THREADS": "1",
-            "MKL_NUM_THREADS": "1",
-            "PYTHONDONTWRITEBYTECODE": "1",
-        }
-        self._proc = subprocess.Popen(
-            [sys.executable, "-I", "-c", _BOOT, json.dumps(cfg)],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=None if self.config.worker_stderr else subprocess.DEVNULL,
-            env=env,
-            cwd=str(_HERE),
-            start_new_session=True,
-        )
-        for f in (self._proc.stdin, self._proc.stdout):
-            _grow_pipe(f.fileno())
-        self._buf = bytearray()
-        self._ready = False
-        self._loaded = set()
-        self._resident = set()
-        self._drops = []
-
-    def _kill(self) -> None:
-        proc, self._proc = self._proc, None
-        if proc is None:
-            return
-        try:
-            proc.kill()
-        except OSError:
-            pass
-        for f in (proc.stdin, proc.stdout):
-            try:
-                if f:
-                    f.close()
-            except OSError:
-                pass
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            pass
-
     def _respawn(self) -> None:
-        self._kill()
+        self._worker.kill()
         self.respawns += 1
-        self._spawn()
+        self._worker = WorkerProcess(self.config)
 
     def _ensure_ready(self) -> None:
         if self._closed:
             raise RuntimeError("Sandbox is closed")
-        if self._proc is None or self._proc.poll() is not None:
+        if not self._worker.alive:
             self._respawn()
-        if not self._ready:
-            header, _ = self._recv(time.monotonic() + self.config.start_timeout_s)
-            if not header.get("ready"):
-                raise RuntimeError(f"sandbox worker did not start: {header}")
-            self._ready = True
-
-    # --- wire
-    def _send(self, msg, arrays: tuple[np.ndarray, ...] = ()) -> None:
-        """A pickled message, then the raw bytes of `arrays` (C-contiguous float64), in one request."""
-        data = pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
-        raw = sum(a.nbytes for a in arrays)
-        try:
-            fd = self._proc.stdin.fileno()
-            for buf in (struct.pack(">II", len(data), raw) + data, *(memoryview(a).cast("B") for a in arrays)):
-                view = memoryview(buf)
-                while view:
-                    view = view[os.write(fd, view) :]
-        except (BrokenPipeError, OSError, ValueError) as exc:
-            raise _Died(str(exc)) from exc
-
-    def _recv(self, deadline: float) -> tuple[dict, bytes]:
-        fd = self._proc.stdout.fileno()
-        while True:
-            if len(self._buf) >= 8:
-                hn, pn = struct.unpack(">II", self._buf[:8])
-                if len(self._buf) >= 8 + hn + pn:
-                    header = json.loads(bytes(self._buf[8 : 8 + hn]))
-                    payload = bytes(self._buf[8 + hn : 8 + hn + pn])
-                    del self._buf[: 8 + hn + pn]
-                    if not isinstance(header, dict):
-                        raise _Died("malformed reply")
-                    return header, payload
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise _TimedOut
-            ready, _, _ = select.select([fd], [], [], remaining)
-            if not ready:
-                raise _TimedOut
-            chunk = os.read(fd, 1 << 20)
-            if not chunk:
-                code = self._proc.wait(timeout=5)
-                raise _Died(f"exit code {code}" if code >= 0 else f"killed by signal {-code}")
-            self._buf += chunk
+        self._worker.wait_ready()
 
     # --- programs
-    def _compiled_for(self, program: ConstraintProgram) -> _Compiled:
-        key = hashlib.sha256(program.source.encode("utf-8", "surrogatepass")).hexdigest()
+    def _compiled_for(self, program: ConstraintProgram) -> CompiledProgram:
+        key = source_key(program.source)
         comp = self._compiled.get(key)
         if comp is None:
             comp = compile_program(program.source)
@@ -359,34 +137,31 @@ class Sandbox:
                 try:
                     self._ensure_ready()
                     self._put(handle)
-                except (_Died, _TimedOut):
+                except (WorkerDied, WorkerTimedOut):
                     self._respawn()  # the next call sends them inline
         return handle
 
     def release_inputs(self, inputs: ResidentInputs) -> None:
         """Let the worker forget `inputs` (sent with the next request; the handle stays usable)."""
         with self._lock:
-            if inputs.wire_id in self._resident:
-                self._resident.discard(inputs.wire_id)
-                self._drops.append(inputs.wire_id)
+            if inputs.wire_id in self._worker.resident:
+                self._worker.resident.discard(inputs.wire_id)
+                self._worker.drops.append(inputs.wire_id)
 
     def _residable(self, inputs: ResidentInputs) -> bool:
         return inputs.nbytes <= self.config.max_resident_mb << 20
 
-    def _take_drops(self) -> tuple[str, ...]:
-        drops, self._drops = tuple(self._drops), []
-        return drops
-
     def _put(self, inputs: ResidentInputs) -> None:
-        self._send(
-            ("put", inputs.wire_id, inputs.ee.shape, inputs.keypoints.shape, self._take_drops()),
+        worker = self._worker
+        worker.send(
+            ("put", inputs.wire_id, inputs.ee.shape, inputs.keypoints.shape, worker.take_drops()),
             (inputs.ee, inputs.keypoints),
         )
-        header, _ = self._recv(time.monotonic() + max(self.config.time_limit_s, self.config.start_timeout_s))
+        header, _ = worker.recv(time.monotonic() + max(self.config.time_limit_s, self.config.start_timeout_s))
         if header.get("put") == inputs.wire_id and header.get("stored"):
-            self._resident.add(inputs.wire_id)
+            worker.resident.add(inputs.wire_id)
         elif "put" not in header and "put_error" not in header:
-            raise _Died("unexpected reply")
+            raise WorkerDied("unexpected reply")
 
     # --- evaluation
     def evaluate(
@@ -440,8 +215,8 @@ class Sandbox:
         n = inputs.rows // T
         res = self.evaluate_inputs(program, inputs, grasped)
         if mask is None:
-            mask = _cost.scope_mask(program, T, mode)
-        costs = _cost.spatial_costs(program, res.values.reshape(n, T, -1), mask, rollouts)
+            mask = scope_mask(program, T, mode)
+        costs = spatial_costs(program, res.values.reshape(n, T, -1), mask, rollouts)
         if res.errors:
             costs = [dataclasses.replace(c, errors={**c.errors, **res.errors}) for c in costs]
         return Rescore(res, costs, mask)
@@ -495,21 +270,22 @@ class Sandbox:
 
         Returns (constraints still to evaluate, program-level error or None).
         """
+        worker = self._worker
         done: set[str] = set()
-        load = comp.key not in self._loaded
+        load = comp.key not in worker.loaded
         spec = (comp.scalar_source, comp.batched_source, comp.mutating) if load else None
-        if inputs is not None and inputs.wire_id in self._resident:
+        if inputs is not None and inputs.wire_id in worker.resident:
             ref, arrays = ("ref", inputs.wire_id), ()
         elif inputs is not None and self._residable(inputs):
             ref, arrays = ("put", inputs.wire_id, ee.shape, kps.shape), (ee, kps)
         else:
             ref, arrays = ("inline", ee.shape, kps.shape), (ee, kps)
         try:
-            self._send(("run", comp.key, spec, tuple(pending), ref, grasped, self._take_drops()), arrays)
+            worker.send(("run", comp.key, spec, tuple(pending), ref, grasped, worker.take_drops()), arrays)
             if load:
                 try:
-                    header, _ = self._recv(time.monotonic() + self.config.time_limit_s)
-                except _TimedOut:
+                    header, _ = worker.recv(time.monotonic() + self.config.time_limit_s)
+                except WorkerTimedOut:
                     err = f"module-level code timed out after {self.config.time_limit_s:g} s"
                     self._hung[(comp.key, "<module>")] = err
                     self._respawn()
@@ -518,40 +294,40 @@ class Sandbox:
                     self._hung[(comp.key, "<module>")] = str(header["load_error"])
                     return pending, str(header["load_error"])
                 if header.get("loaded") != comp.key:
-                    raise _Died("unexpected reply")
-                self._loaded.add(comp.key)
+                    raise WorkerDied("unexpected reply")
+                worker.loaded.add(comp.key)
             deadline = time.monotonic() + self.config.time_limit_s
             while True:
-                header, payload = self._recv(deadline)
+                header, payload = worker.recv(deadline)
                 if header.get("done"):
                     if ref[0] == "put":
-                        self._resident.add(inputs.wire_id)
+                        worker.resident.add(inputs.wire_id)
                     return [], None
                 if "missing" in header:
-                    self._loaded.discard(comp.key)
+                    worker.loaded.discard(comp.key)
                     return [n for n in pending if n not in done], None
                 if "missing_inputs" in header:
-                    self._resident.discard(inputs.wire_id if inputs is not None else "")
+                    worker.resident.discard(inputs.wire_id if inputs is not None else "")
                     return [n for n in pending if n not in done], None
                 if "input_error" in header:
                     return [n for n in pending if n not in done], f"the worker could not take the inputs ({header['input_error']})"
                 name = header.get("name")
                 if name not in col or name in done:
-                    raise _Died("unexpected reply")
+                    raise WorkerDied("unexpected reply")
                 vals = np.frombuffer(payload, dtype="<f8")
                 if vals.shape != (ee.shape[0],):
-                    raise _Died("malformed values")
+                    raise WorkerDied("malformed values")
                 values[:, col[name]] = vals
                 if header.get("error"):
                     errors[name] = str(header["error"])
                 vec[name] = bool(header.get("vectorized"))
                 done.add(name)
-        except _Died as exc:
-            if load and comp.key not in self._loaded:
+        except WorkerDied as exc:
+            if load and comp.key not in worker.loaded:
                 self._respawn()
                 return pending, f"the worker process died while loading the program ({exc})"
             return self._overrun(comp, pending, done, errors, exc), None
-        except _TimedOut as exc:
+        except WorkerTimedOut as exc:
             return self._overrun(comp, pending, done, errors, exc), None
 
     def _overrun(self, comp, pending, done, errors, exc) -> list[str]:
@@ -559,7 +335,7 @@ class Sandbox:
         rest = [n for n in pending if n not in done]
         if rest:
             culprit = rest[0]
-            if isinstance(exc, _TimedOut):
+            if isinstance(exc, WorkerTimedOut):
                 msg = f"{culprit}: timed out after {self.config.time_limit_s:g} s"
             else:
                 msg = f"{culprit}: the worker process died ({exc}); memory or CPU limit?"
@@ -585,11 +361,10 @@ class BatchEvaluator:
 
     @property
     def names(self) -> tuple[str, ...]:
+        """The program's constraint names: the columns of the values."""
         return self.program.names
 
     def __call__(self, ee: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
         self.last = self.sandbox.evaluate(self.program, ee, keypoints, self.grasped)
         return self.last.values
 
-
-EvaluatorFn = Callable[[np.ndarray, np.ndarray], np.ndarray]

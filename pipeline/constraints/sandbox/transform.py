@@ -1,12 +1,13 @@
 """Rewrite a validated scalar function into its batched form (predicated execution of `if`).
 
-The batched function receives `Batched` inputs (see `runtime.py`); data operations batch at run
+The batched function receives `Batched` inputs (see `batched.py`); data operations batch at run
 time through that type. What the rewrite adds is control flow: an `if` whose condition differs
 between rows runs both branches under masks (`_bx_m`), assignments inside them merge with
 `np.where`, and `return` records its value for the rows in the mask (`_bx_ret`, `_bx_done`). An `if`
 whose condition is the same for the whole batch runs natively, so recursion with a plain base case
-still terminates. `x if c else y`, `and`/`or`/`not` and chained comparisons become runtime helpers
-that evaluate both sides only when the condition is batched. Anything with no batched form raises
+still terminates. `x if c else y`, `and`/`or`/`not` and chained comparisons become calls of the
+helpers in `predication.py`, which evaluate both sides only when the condition is batched. The
+helpers are named `_bx_<name>` in the rewritten code. Anything with no batched form raises
 `Unbatchable` at run time and the caller evaluates that function row by row.
 """
 
@@ -53,7 +54,7 @@ def _thunk(node: ast.expr) -> ast.Lambda:
 
 
 class _ExprRewriter(ast.NodeTransformer):
-    """IfExp, BoolOp, not and chained comparisons -> runtime helpers."""
+    """IfExp, BoolOp, not and chained comparisons -> calls of the `predication.py` helpers."""
 
     def visit_IfExp(self, node: ast.IfExp):
         self.generic_visit(node)

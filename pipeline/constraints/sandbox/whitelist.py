@@ -1,6 +1,7 @@
 """What a constraint program may name: the single source of truth for the validator and the worker.
 
-This module imports nothing (the sandbox worker loads it by file path before any untrusted code).
+This module imports nothing: the sandbox worker imports it flat from this folder before any untrusted
+code, the validator (`pipeline.constraints.validate`) by its full module path.
 """
 
 # numpy functions and constants reachable as `np.<name>`.

@@ -1,5 +1,4 @@
-"""The simulated controller's motion model (`pipeline.robot.simulator`): queued commands and the joint
-paths they become.
+"""The simulated controller's motion model: queued commands and the joint paths they become.
 
 A motion is a piecewise-linear joint path reached at cumulative times (constant joint velocity between
 samples, no acceleration phase). MovJ and ServoJ are one joint-linear piece; MovL samples the Cartesian
@@ -15,7 +14,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from .protocol import ALARM_IK_OUT_OF_RANGE, ALARM_SINGULARITY
+from pipeline.robot.codes import ALARM_IK_OUT_OF_RANGE, ALARM_SINGULARITY
 
 MOVL_STEP_M = 0.002  # MovL path sampling
 MOVL_STEP_RAD = np.deg2rad(1.0)
@@ -55,9 +54,11 @@ class MotionSegment:
 
     @property
     def duration(self) -> float:
+        """Seconds from the segment's start to its last sample."""
         return float(self.ts[-1])
 
     def at(self, t: float) -> np.ndarray:
+        """Joints (6,) at `t` s into the segment."""
         return np.array([np.interp(t, self.ts, self.qs[:, j]) for j in range(6)])
 
 

@@ -1,6 +1,6 @@
-"""`emboalign-viz dispatch`: send a stored session's trial to a Dobot controller, headless.
+"""`emboalign-viz robot-sim | dispatch`: a simulated Dobot controller, and a stored trial sent to a Dobot.
 
-`dispatch_session` is what the command calls and what tests call directly. It opens the session,
+`dispatch_session` is what `dispatch` calls and what tests call directly. It opens the session,
 prepares the trial from the robot's current joints, prints the pre-flight, and only when armed sends
 it; the result is stored as a new version of the session's "execute" stage (backend "dobot:<host>"),
 plus a verdict when there was a success check to make.
@@ -10,11 +10,42 @@ from __future__ import annotations
 
 import ipaddress
 import socket
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
+from pipeline.execute import execution_from_dispatch
+# Modules, not names: tests replace `dispatch.DispatchConfig` and `simulator.robot_sim_main`.
+from pipeline.robot import dispatch, simulator
+from pipeline.robot.client import DobotClient, DobotConnectionError, DobotTimeout
+from pipeline.robot.model import Nova2Model
+
+from emboalign_viz.app.restore import session_calibrated, trial_from_session
+from emboalign_viz.cli.common import UsageError, print_json
+from emboalign_viz.store import Session
+
+
+def cmd_robot_sim(args) -> int:
+    """Serve the simulated controller until Ctrl-C."""
+    return simulator.robot_sim_main(args.host, args.dashboard_port, args.feedback_port)
+
+
+def cmd_dispatch(args) -> int:
+    """Pre-flight a stored session's trial on a controller and, with --arm, send it (exit 1 unless it passed)."""
+    if not args.session_dir.is_dir():
+        raise UsageError(f"{args.session_dir}: no such session directory")
+    try:
+        result = dispatch_session(args.session_dir, args.host, arm=args.arm, dashboard_port=args.dashboard_port,
+                                  feedback_port=args.feedback_port, source=args.source,
+                                  out=lambda line: sys.stdout.write(line + "\n"))
+    except (DobotConnectionError, DobotTimeout) as e:
+        raise UsageError(f"cannot reach the controller: {e}")
+    if args.json:
+        print_json(result)
+    if not args.arm:
+        return 0 if result["preflight"]["ok"] else 1
+    return 0 if result["outcome"] == "completed" else 1
 
 
 def default_source(host: str) -> str:
@@ -24,18 +55,6 @@ def default_source(host: str) -> str:
     except (OSError, ValueError):
         return "real-robot"
     return "simulated-controller" if addr.is_loopback else "real-robot"
-
-
-def session_calibrated(session, trial) -> bool:
-    """Whether the session's camera is placed in the robot's frame: the embedded tabletop always is; an
-    imported session only when the manifest does not mark it camera-framed (DESIGN: imported without
-    extrinsics) and its camera-to-world transform is not the identity (a camera-framed scene's is)."""
-    if trial.world is not None:
-        return True
-    obs = trial.outputs.get("observation")
-    if obs is None or session.manifest.get("camera_framed", False):
-        return False
-    return not np.allclose(np.asarray(obs.camera.T_world_cam), np.eye(4))
 
 
 def _check_lines(prepared) -> list[str]:
@@ -56,13 +75,7 @@ def dispatch_session(path: Path, host: str, *, arm: bool = False, dashboard_port
         A JSON-able summary: preflight checks, what would be sent, and when sent the outcome, the
         stored execute version and the verdict.
     """
-    from emboalign_viz.app.state import trial_from_session
-    from emboalign_viz.store.sessions import Session
-    from pipeline.robot.client import DobotClient
-    from pipeline.robot.dispatch import DispatchConfig, Dispatcher, execution_from_dispatch, prepare
-    from pipeline.robot.model import Nova2Model
-
-    config = config or DispatchConfig()
+    config = config or dispatch.DispatchConfig()
     source = source or default_source(host)
     session = Session.load(Path(path))
     trial = trial_from_session(session)
@@ -71,7 +84,7 @@ def dispatch_session(path: Path, host: str, *, arm: bool = False, dashboard_port
     try:
         with DobotClient(host, dashboard_port, feedback_port) as client:
             q_now = client.latest_feedback(0.5).q_actual_rad
-            prepared = prepare(trial, model, q_now, config, calibrated=session_calibrated(session, trial))
+            prepared = dispatch.prepare(trial, model, q_now, config, calibrated=session_calibrated(session, trial))
             out(f"dispatch {session.path.name} -> dobot:{host} ({source})")
             for line in prepared.summary:
                 out("  " + line)
@@ -87,7 +100,7 @@ def dispatch_session(path: Path, host: str, *, arm: bool = False, dashboard_port
                 result["outcome"] = None
                 return result
             t0 = time.perf_counter()
-            record = Dispatcher(client, model, config).run(
+            record = dispatch.Dispatcher(client, model, config).run(
                 prepared, armed=True, on_progress=lambda f, msg: out(f"  {f * 100:5.1f} %  {msg}"))
             duration = time.perf_counter() - t0
     finally:

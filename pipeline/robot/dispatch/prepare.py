@@ -1,13 +1,8 @@
-"""Dispatch of one trial to a Dobot Nova 2: prepare (everything decided before anything is sent), a dry
-run for the viewer, and the Execution that closes the loop; the import path of the guarded ServoJ stream.
+"""Everything decided before a trial is sent to a Dobot Nova 2: `prepare` builds the program, the
+time-parametrised plan and its pre-flight from a Trial (`Prepared`), and `dry_run_frames` animates
+the plan for the viewer.
 
-`prepare` builds the program, the time-parametrised plan and its pre-flight from a Trial. `Dispatcher.run`
-(implemented in `pipeline.robot._stream`, re-exported here with `DispatchConfig`, `DispatchRecord`,
-`check_stream` and the outcome constants) sends it only when armed and safe, and watches it while
-streaming. `execution_from_dispatch` turns the executed joint stream into the pipeline's `Execution`.
-
-Frames and units: world = robot base unless `T_world_base` says otherwise; SI inside (m, rad, s),
-degrees only at the wire (`DobotClient.servoj`).
+Frames and units: world = robot base unless `T_world_base` says otherwise; SI inside (m, rad, s).
 """
 
 from __future__ import annotations
@@ -16,24 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.robot._stream import (
-    OUTCOMES,
-    SETTLE_TOL_RAD,
-    TRACKING_WINDOW,
-    DispatchConfig,
-    Dispatcher,
-    DispatchRecord,
-    check_stream,
-)
+from pipeline.grasp.base import backproject_pixels
+from pipeline.robot.dispatch.limits import DispatchConfig
 from pipeline.robot.model import Nova2Model
 from pipeline.robot.plan import Plan, Preflight, Segment, build_program, plan, preflight
-from pipeline.core.types import Execution, Verdict
-
-__all__ = [
-    "CLOUD_VOXEL_M", "OUTCOMES", "SETTLE_TOL_RAD", "TRACKING_WINDOW", "DispatchConfig", "DispatchRecord",
-    "Dispatcher", "Prepared", "check_stream", "dry_run_frames", "execution_from_dispatch", "prepare",
-    "prepare_poses", "scene_cloud",
-]
 
 CLOUD_VOXEL_M = 0.005  # the pre-flight collision cloud is thinned to one point per voxel
 
@@ -53,10 +34,6 @@ class Prepared:
     summary: list[str]
 
 
-
-# Prepare ------------------------------------------------------------------------------------------
-
-
 def _voxel_thin(P: np.ndarray, voxel: float) -> np.ndarray:
     """Indices of one point per occupied voxel."""
     if len(P) == 0:
@@ -68,8 +45,6 @@ def _voxel_thin(P: np.ndarray, voxel: float) -> np.ndarray:
 def scene_cloud(observation, object_name: str) -> tuple[np.ndarray, np.ndarray]:
     """World points of the observation's valid depth (P, 3), thinned to CLOUD_VOXEL_M, and a (P,) mask
     of the grasped object's points (its instance mask), which the collision check exempts."""
-    from pipeline.grasp.embedded import backproject_pixels
-
     depth, masks = np.asarray(observation.depth), np.asarray(observation.instance_masks)
     v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
     P = backproject_pixels(np.stack([u, v], axis=1), depth[v, u], observation.camera)
@@ -164,80 +139,3 @@ def dry_run_frames(prepared: Prepared, model: Nova2Model,
         q = np.array([np.interp(ti, p.t, p.q[:, j]) for j in range(6)])
         frames.append({name: T_wb @ T for name, T in model.link_poses(q).items()})
     return t, frames
-
-
-
-# Closing the loop ---------------------------------------------------------------------------------
-
-
-def _held_interval(record: DispatchRecord) -> tuple[float | None, float | None]:
-    """(t_close, t_open) of the executed gripper events: the first close, the first open after it (None
-    when it never happened)."""
-    t_close = next((t for t, v in record.gripper_events if v == 1), None)
-    if t_close is None:
-        return None, None
-    return t_close, next((t for t, v in record.gripper_events if v == 0 and t >= t_close), None)
-
-
-def _executed_tcp(record: DispatchRecord, model: Nova2Model, t0: float, t1: float, period: float) -> np.ndarray:
-    """TCP poses (N, 4, 4) of the executed joint stream (feedback), resampled at `period` over [t0, t1]."""
-    t = np.append(np.arange(t0, t1, period), t1)
-    q = np.stack([np.interp(t, record.t_feedback, record.q_feedback[:, j]) for j in range(6)], axis=1)
-    return model.fk_batch(q)
-
-
-def execution_from_dispatch(trial, record: DispatchRecord, source: str, world=None, *,
-                            model: Nova2Model | None = None, period_s: float = 0.03) -> Execution:
-    """The Execution of a dispatch, judged on the embedded tabletop when `world` is given.
-
-    With a world (closing the loop in simulation), the executed joint stream (q_feedback) becomes TCP
-    poses with `model.fk`, resampled at `period_s`, and only the part between the executed ToolDO close
-    and open events is judged with `pipeline.sim.execute`: the object is held exactly while the gripper
-    was closed, and the close pose the arm actually reached is the grasp. Approach and retreat are not
-    judged (as for the kinematic executor, which also starts at the grasp). A dispatch that did not
-    complete is never a success, whatever the world check says (its details are kept).
-
-    Without a world there is no success check: the verdict says success=False with details
-    {"judged": False} and a reason asking for a human annotation; callers should not store it as a
-    verdict (the `dispatch` command does not).
-
-    Args:
-        source: "simulated-controller" or "real-robot".
-        model: the arm model of the dispatch (default `Nova2Model()`, the tabletop gripper's TCP).
-    """
-    if source not in ("simulated-controller", "real-robot"):
-        raise ValueError(f"source: expected 'simulated-controller' or 'real-robot', got {source!r}")
-    model = model or Nova2Model()
-    traj = trial.outputs.get("optimize")
-    traj = traj.trajectory if traj is not None else trial.outputs.get("retarget")
-    rec = record.to_record()
-    rec["planned_T_world_tcp"] = model.fk_batch(record.planned_q)
-    if traj is not None:
-        rec["xi_T_world_ee"] = traj.T_world_ee
-    t_close, t_open = _held_interval(record)
-    dispatch = {"outcome": record.outcome, "reason": record.reason, "t_close": t_close, "t_open": t_open,
-                "max_tracking_error_rad": record.max_tracking_error_rad, "judged": world is not None}
-    source_name = traj.source if traj is not None else ""
-    if world is None:
-        verdict = Verdict(False, source, {"dispatch": dispatch, "judged": False},
-                          f"not judged: no success check without the embedded tabletop; annotate the outcome "
-                          f"(dispatch {record.outcome}: {record.reason})")
-        return Execution(verdict=verdict, trajectory_source=source_name, record=rec)
-    grasp = trial.outputs["grasp"]
-    if t_close is None or len(record.t_feedback) == 0:
-        verdict = Verdict(False, source, {"dispatch": dispatch, "judged": True},
-                          f"failed: the gripper never closed (dispatch {record.outcome}: {record.reason})")
-        return Execution(verdict=verdict, trajectory_source=source_name, record=rec)
-    from pipeline.sim import execute
-
-    t_end = min(t_open if t_open is not None else record.t_feedback[-1], float(record.t_feedback[-1]))
-    T_held = _executed_tcp(record, model, t_close, max(t_end, t_close), period_s)
-    verdict, sim_record = execute(world, T_held, T_held[0], grasp.object_name)
-    dispatch["grasp_offset_m"] = float(np.linalg.norm(T_held[0][:3, 3] - grasp.T_world_grasp[:3, 3]))
-    details = {**verdict.details, "dispatch": dispatch, "judged": True}
-    success = bool(verdict.success and record.outcome == "completed")
-    reason = verdict.reason if record.outcome == "completed" else (
-        f"failed: dispatch {record.outcome} ({record.reason}); world check: {verdict.reason}")
-    rec["tabletop"] = sim_record
-    rec["held_T_world_tcp"] = T_held
-    return Execution(verdict=Verdict(success, source, details, reason), trajectory_source=source_name, record=rec)

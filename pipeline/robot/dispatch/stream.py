@@ -1,12 +1,10 @@
 """The guarded ServoJ stream of a prepared trial to a Dobot Nova 2 and its monitoring.
 
-`Dispatcher.run` sends a `pipeline.robot.dispatch.Prepared` only when armed, when the pre-flight passed,
-when the robot's joints (read from the feedback stream) are at the plan's start and when the stream it is
-about to send passes its own limit check (`check_stream`); otherwise it refuses and sends nothing. While
-streaming it watches every feedback packet and stops the arm on a tracking deviation, a controller error,
-lost feedback or a lost dashboard link, or a stop request. `DispatchConfig` holds the streaming and
-monitoring limits, `DispatchRecord` what happened on the wire. Everything public here is re-exported by
-`pipeline.robot.dispatch`, the import path to use.
+`Dispatcher.run` sends a `Prepared` only when armed, when the pre-flight passed, when the robot's joints
+(read from the feedback stream) are at the plan's start and when the stream it is about to send passes
+its own limit check (`limits.check_stream`); otherwise it refuses and sends nothing. While streaming it
+watches every feedback packet and stops the arm on a tracking deviation, a controller error, lost
+feedback or a lost dashboard link, or a stop request. `DispatchRecord` is what happened on the wire.
 
 Gripper: the ToolDO of a gripper event is sent as `ToolDOInstant(1, v)` right after the ServoJ that
 follows the event's sample, i.e. when the arm has just reached the grasp (or release) pose and holds
@@ -20,45 +18,25 @@ s), degrees only at the wire (`DobotClient.servoj`).
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 import numpy as np
 
 from pipeline.robot.client import DobotClient, DobotConnectionError, DobotError, DobotTimeout
-from pipeline.robot.model import JOINT_NAMES, Q_MAX, Q_MIN, Nova2Model
+from pipeline.robot.codes import RobotMode
+from pipeline.robot.dispatch.limits import DispatchConfig, check_stream
+from pipeline.robot.dispatch.prepare import Prepared
+from pipeline.robot.model import JOINT_NAMES, Nova2Model
 from pipeline.robot.plan import Plan, PlanConfig
-from pipeline.robot.protocol import DobotProtocolError, RobotMode
-
-if TYPE_CHECKING:  # dispatch.py imports this module; Prepared is only an annotation here
-    from pipeline.robot.dispatch import Prepared
+from pipeline.robot.protocol import DobotProtocolError
 
 OUTCOMES = ("completed", "stopped", "deviation", "controller-error", "lost-connection", "refused")
 TRACKING_WINDOW = 4  # commands: the arm may lag this many servo periods behind the stream (queue, latency)
 SETTLE_TOL_RAD = 2e-3  # the arm has settled when idle (RobotMode 5) this close to the last command
-_MOVING_LINKS = ("Link1", "Link2", "Link3", "Link4", "Link5", "Link6", "tcp")
 _POLL_S = 0.001
-
-
-@dataclass(frozen=True)
-class DispatchConfig:
-    """Streaming and monitoring limits. `servo_period_s` is the one servo period: it overrides
-    `plan.servo_period_s` (see `plan_config`)."""
-
-    servo_period_s: float = 0.03
-    max_tracking_error_rad: float = 0.08  # stop when |q_actual - q_sent| exceeds this on any joint
-    feedback_timeout_s: float = 0.1  # stop when no feedback packet arrived for this long
-    settle_timeout_s: float = 5.0
-    plan: PlanConfig = PlanConfig()
-
-    @property
-    def plan_config(self) -> PlanConfig:
-        """The PlanConfig used for planning and checks, at this config's servo period."""
-        return dataclasses.replace(self.plan, servo_period_s=self.servo_period_s)
-
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,6 +63,7 @@ class DispatchRecord:
 
     @property
     def max_tracking_error_rad(self) -> float:
+        """The largest tracking error seen (0 when no feedback was logged)."""
         return float(self.tracking_error_rad.max()) if len(self.tracking_error_rad) else 0.0
 
     def to_record(self) -> dict[str, Any]:
@@ -101,38 +80,12 @@ class DispatchRecord:
         }
 
 
-
 class _Abort(Exception):
+    """A stop condition met while running: the run ends with `outcome` for `reason`."""
+
     def __init__(self, outcome: str, reason: str):
         super().__init__(reason)
         self.outcome, self.reason = outcome, reason
-
-
-def check_stream(stream: np.ndarray, model: Nova2Model, config: PlanConfig, T_world_base: np.ndarray) -> str:
-    """Why the joint stream (S, 6) must not be sent ("" when it may): non-finite values, joint limits,
-    joint speed between consecutive commands, workspace box and table for the TCP and link origins."""
-    if not np.all(np.isfinite(stream)):
-        return "the stream has non-finite joint values"
-    over = np.argwhere((stream > Q_MAX + 1e-9) | (stream < Q_MIN - 1e-9))
-    if len(over):
-        k, j = over[0]
-        return f"command {k}: {JOINT_NAMES[j]} at {stream[k, j]:.3f} rad is beyond its limit"
-    if len(stream) > 1:
-        ratio = np.abs(np.diff(stream, axis=0)) / (config.joint_speed_limits * config.servo_period_s)
-        if ratio.max() > 1 + 1e-9:
-            k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
-            return (f"command {k} -> {k + 1}: {JOINT_NAMES[j]} would move at {ratio[k, j]:.2f} x its speed limit "
-                    f"({config.joint_speed_limits[j]:.3f} rad/s)")
-    lo, hi = np.asarray(config.workspace_min_m), np.asarray(config.workspace_max_m)
-    z_min = config.table_z_m + config.table_margin_m
-    for k, q in enumerate(stream):
-        poses = model.link_poses(q)
-        for name in _MOVING_LINKS:
-            p = (T_world_base @ poses[name])[:3, 3]
-            if np.any(p < lo - 1e-9) or np.any(p > hi + 1e-9) or p[2] < z_min - 1e-9:
-                return (f"command {k}: {name} at ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m leaves the workspace box "
-                        f"or goes below z = {z_min:.3f} m")
-    return ""
 
 
 def _lead_in(q_from: np.ndarray, q_to: np.ndarray, config: PlanConfig) -> np.ndarray:

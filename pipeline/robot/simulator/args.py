@@ -1,17 +1,18 @@
-"""Argument checks of the simulated controller's dashboard commands (`pipeline.robot.simulator`).
+"""Argument checks of the simulated controller's dashboard commands (`commands.py`).
 
 Each helper reads a parsed `Request` and returns its values, or raises `CmdError` with the code the
 firmware V4 controller answers: -20000 for a wrong argument count or an unknown named argument,
 -3000X / -4000X for the type / range of the X-th positional argument and -5000X / -6000X for the type /
 range of the X-th optional (named) argument, X counted in the documented order of the options
-(`protocol.param_error`).
+(`pipeline.robot.codes.param_error`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .protocol import Request, param_error, parse_number_list
+from pipeline.robot.codes import param_error
+from pipeline.robot.protocol import Request, parse_number_list
 
 # (name, lo, hi, lo_inclusive, integer) per option, in documented order (the index X of -5000X/-6000X).
 MOV_OPTS = (("user", 0, 50, True, True), ("tool", 0, 50, True, True), ("a", 0, 100, False, False),

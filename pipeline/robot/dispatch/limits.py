@@ -1,0 +1,59 @@
+"""The limits of a dispatch: how it streams and how closely it is watched (`DispatchConfig`), and the
+last check of the exact joint stream before anything is sent (`check_stream`).
+
+Joints rad, positions m in the world frame (world = robot base unless `T_world_base` says otherwise).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.robot.model import JOINT_NAMES, Q_MAX, Q_MIN, Nova2Model
+from pipeline.robot.plan import MOVING_LINKS, PlanConfig
+
+
+@dataclass(frozen=True)
+class DispatchConfig:
+    """Streaming and monitoring limits. `servo_period_s` is the one servo period: it overrides
+    `plan.servo_period_s` (see `plan_config`)."""
+
+    servo_period_s: float = 0.03
+    max_tracking_error_rad: float = 0.08  # stop when |q_actual - q_sent| exceeds this on any joint
+    feedback_timeout_s: float = 0.1  # stop when no feedback packet arrived for this long
+    settle_timeout_s: float = 5.0
+    plan: PlanConfig = PlanConfig()
+
+    @property
+    def plan_config(self) -> PlanConfig:
+        """The PlanConfig used for planning and checks, at this config's servo period."""
+        return dataclasses.replace(self.plan, servo_period_s=self.servo_period_s)
+
+
+def check_stream(stream: np.ndarray, model: Nova2Model, config: PlanConfig, T_world_base: np.ndarray) -> str:
+    """Why the joint stream (S, 6) must not be sent ("" when it may): non-finite values, joint limits,
+    joint speed between consecutive commands, workspace box and table for the TCP and link origins."""
+    if not np.all(np.isfinite(stream)):
+        return "the stream has non-finite joint values"
+    over = np.argwhere((stream > Q_MAX + 1e-9) | (stream < Q_MIN - 1e-9))
+    if len(over):
+        k, j = over[0]
+        return f"command {k}: {JOINT_NAMES[j]} at {stream[k, j]:.3f} rad is beyond its limit"
+    if len(stream) > 1:
+        ratio = np.abs(np.diff(stream, axis=0)) / (config.joint_speed_limits * config.servo_period_s)
+        if ratio.max() > 1 + 1e-9:
+            k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+            return (f"command {k} -> {k + 1}: {JOINT_NAMES[j]} would move at {ratio[k, j]:.2f} x its speed limit "
+                    f"({config.joint_speed_limits[j]:.3f} rad/s)")
+    lo, hi = np.asarray(config.workspace_min_m), np.asarray(config.workspace_max_m)
+    z_min = config.table_z_m + config.table_margin_m
+    for k, q in enumerate(stream):
+        poses = model.link_poses(q)
+        for name in MOVING_LINKS:
+            p = (T_world_base @ poses[name])[:3, 3]
+            if np.any(p < lo - 1e-9) or np.any(p > hi + 1e-9) or p[2] < z_min - 1e-9:
+                return (f"command {k}: {name} at ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m leaves the workspace box "
+                        f"or goes below z = {z_min:.3f} m")
+    return ""
