@@ -16,7 +16,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from pipeline.execute import execution_from_dispatch
+from pipeline.execute.controller import execution_from_dispatch
 from pipeline.robot import dispatch as dp
 from pipeline.robot.client import DobotClient
 from pipeline.robot.model import Nova2Model

@@ -52,7 +52,7 @@ class StageRow:
 
     stage: str
     title: str
-    state: str  # pipeline.graph.trial.STATES
+    state: str  # one of pipeline.graph.STATES
     backend: str
     note: str
     error: str | None

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from pipeline.execute import execution_from_dispatch
+from pipeline.execute.controller import execution_from_dispatch
 # Modules, not names: tests replace `dispatch.DispatchConfig` and `simulator.robot_sim_main`.
 from pipeline.robot import dispatch, simulator
 from pipeline.robot.client import DobotClient, DobotConnectionError, DobotTimeout

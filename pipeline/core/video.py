@@ -51,6 +51,20 @@ def encode_mp4(frames: np.ndarray, fps: float) -> bytes:
         os.unlink(path)
 
 
+def _read_rgb(cap: cv2.VideoCapture) -> list[np.ndarray]:
+    """Every frame an opened capture yields, as RGB; releases the capture."""
+    frames = []
+    try:
+        while True:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    finally:
+        cap.release()
+    return frames
+
+
 def decode_mp4(data: bytes) -> np.ndarray:
     """Decode mp4 bytes to (T, H, W, 3) uint8 RGB frames; deterministic for the same bytes."""
     if not data:
@@ -62,15 +76,7 @@ def decode_mp4(data: bytes) -> np.ndarray:
         cap = cv2.VideoCapture(path)
         if not cap.isOpened():
             raise ValueError("decode_mp4: OpenCV could not open the video.")
-        frames = []
-        try:
-            while True:
-                ok, bgr = cap.read()
-                if not ok:
-                    break
-                frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-        finally:
-            cap.release()
+        frames = _read_rgb(cap)
     finally:
         os.unlink(path)
     if not frames:
@@ -91,3 +97,16 @@ def video_fps(data: bytes) -> float:
             cap.release()
     finally:
         os.unlink(path)
+
+
+def read_video_file(path: str | os.PathLike) -> tuple[np.ndarray, float]:
+    """(F, H, W, 3) uint8 RGB frames and the stored fps (0.0 when unknown) of any video OpenCV reads."""
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        cap.release()
+        raise ValueError(f"could not open video {path}")
+    fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    frames = _read_rgb(cap)
+    if not frames:
+        raise ValueError(f"video {path} holds no decodable frame")
+    return np.stack(frames), fps

@@ -1,8 +1,17 @@
-"""The execute stage: run the final trajectory and judge it.
+"""The execute stage: run the final trajectory and judge it (paper Sec. IV-A, the success check).
 
-The embedded tabletop executes it kinematically (`embedded.py`); a dispatch to the simulated or the real
-Nova 2 controller is judged from the joint stream it executed (`controller.py`).
+- `embedded.py`: `TabletopExecutor`, the trajectory run kinematically on the simulated tabletop (the
+  embedded backend, "kinematic-sim").
+- `controller.py`: `execution_from_dispatch`, a dispatch to the simulated or the real Nova 2 controller
+  judged from the joint stream it executed. It needs the robot model (pinocchio), so like every real
+  adapter it is named in `BACKENDS` and imported from its module, not loaded with this package.
 """
 
-from pipeline.execute.controller import execution_from_dispatch
 from pipeline.execute.embedded import TabletopExecutor
+
+BACKENDS: dict[str, str] = {
+    "kinematic-sim": "pipeline.execute.embedded:TabletopExecutor",
+    "controller": "pipeline.execute.controller:execution_from_dispatch",
+}
+
+__all__ = ["BACKENDS", "TabletopExecutor"]

@@ -11,12 +11,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.core.model_io import ExternalCommandError, format_command, natural_path_key, run_command
 from pipeline.core.types import Observation, RolloutSet
+from pipeline.core.video import read_video_file
 from pipeline.rollouts.frames import VIDEO_EXTENSIONS, fit_to_observation, make_rollout, resampled_fps
 
 
@@ -39,26 +39,6 @@ class ExternalVideosConfig:
 
 
 _VIDEO_FIELDS = ("image", "instruction", "n", "t", "seed", "out_dir", "width", "height")
-
-
-def read_video_file(path: str | os.PathLike) -> tuple[np.ndarray, float]:
-    """(F, H, W, 3) uint8 RGB frames and the stored fps (0.0 when unknown) of any video OpenCV reads."""
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise ValueError(f"could not open video {path}")
-    frames = []
-    try:
-        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
-        while True:
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-    finally:
-        cap.release()
-    if not frames:
-        raise ValueError(f"video {path} holds no decodable frame")
-    return np.stack(frames), fps
 
 
 class ExternalCommandVideos:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from pipeline.core.config import PipelineConfig
-from pipeline.execute import execution_from_dispatch
+from pipeline.execute.controller import execution_from_dispatch
 from pipeline.robot.client import DobotClient
 from pipeline.robot.dispatch import DispatchConfig, Dispatcher, dry_run_frames, prepare, prepare_poses
 from pipeline.robot.model import Nova2Model

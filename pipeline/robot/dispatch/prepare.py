@@ -77,7 +77,7 @@ def prepare(trial, model: Nova2Model, q_current, config: DispatchConfig = Dispat
         calibrated: whether the camera-to-robot transform is a real calibration. Default: the embedded
             tabletop (`trial.world is not None`) is calibrated by construction; an imported scene is
             not, because a Trial does not say whether its observation is camera-framed (the session
-            manifest's `camera_framed` does: see `emboalign_viz.cli.dispatch.session_calibrated`).
+            manifest's `camera_framed` does, and the tool passes that in).
         T_world_base: (4, 4) robot base in the world; identity (world = robot base) by default.
     """
     grasp = trial.outputs.get("grasp")
