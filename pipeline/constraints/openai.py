@@ -35,6 +35,7 @@ from pipeline.constraints.base import VlmAnswer
 from pipeline.constraints.check import check_program
 from pipeline.constraints.parse import parse_program
 from pipeline.constraints.prompt import build_prompt, extract_program, is_camera_framed
+from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.core.types import Keypoints, Observation
 
@@ -160,6 +161,11 @@ class OpenAIChatVLM:
     def __init__(self, config: OpenAIChatConfig, *, sandbox: Any = None):
         self.config = config
         self._sandbox = sandbox
+
+    @classmethod
+    def from_choice(cls, arg: str, *, device: str, config: PipelineConfig) -> "OpenAIChatVLM":
+        """`--vlm openai[:MODEL]`: base URL, key and (without MODEL) the model from the environment."""
+        return cls(OpenAIChatConfig.from_env(model=arg or None))
 
     @property
     def name(self) -> str:

@@ -27,7 +27,6 @@ from typing import Any, Callable
 import numpy as np
 
 from pipeline import constraints, depth, grasp, plausibility, rollouts, tracking
-from pipeline.constraints import OpenAIChatConfig
 from pipeline.core.config import PipelineConfig
 from pipeline.depth import EmbeddedDepth, EmbeddedDepthConfig
 from pipeline.grasp import AntipodalConfig, AntipodalGrasp
@@ -162,10 +161,7 @@ def load(spec: str) -> Any:
 def build_backend(stage: str, value: str, device: str, config: PipelineConfig) -> Any:
     """The real backend `value` names for `stage` (e.g. "vjepa2:/models/v"), built now."""
     kind, _, arg = value.partition(":")
-    cls = load(STAGE_BACKENDS[stage][kind])
-    if kind == "openai":  # OpenAIChatVLM takes its config, which reads the model from the choice or the environment
-        return cls(OpenAIChatConfig.from_env(model=arg or None))
-    return cls.from_choice(arg, device=device, config=config)
+    return load(STAGE_BACKENDS[stage][kind]).from_choice(arg, device=device, config=config)
 
 
 def apply_choice(trial, choice: BackendChoice) -> None:

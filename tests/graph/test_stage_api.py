@@ -8,7 +8,20 @@ import sys
 import numpy as np
 import pytest
 
-from pipeline import constraints, depth, grasp, keypoints, observation, plausibility, retarget, rollouts, selection, tracking
+from pipeline import (
+    constraints,
+    depth,
+    execute,
+    grasp,
+    keypoints,
+    observation,
+    optimize,
+    plausibility,
+    retarget,
+    rollouts,
+    selection,
+    tracking,
+)
 from pipeline.constraints import RecordedProgramWriter, write_program
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
@@ -19,7 +32,8 @@ from pipeline.observation import TabletopCamera, TabletopConfig, observe_scene
 from pipeline.rollouts import EmbeddedVideoModel, propose_rollouts
 from pipeline.rollouts.folder import FolderVideos
 
-PACKAGES = (observation, keypoints, constraints, rollouts, plausibility, tracking, depth, selection, grasp, retarget)
+PACKAGES = (observation, keypoints, constraints, rollouts, plausibility, tracking, depth, selection, grasp, retarget,
+            optimize, execute)
 
 
 def test_every_backend_name_points_at_its_class():
@@ -42,7 +56,7 @@ def test_the_flags_take_the_same_names_as_before():
     }
     for stage, table in STAGE_BACKENDS.items():
         for name, spec in table.items():
-            if name not in ("embedded", "openai"):  # the VLM is built from its environment-reading config
+            if name != "embedded":
                 assert hasattr(load(spec), "from_choice"), (stage, name)
 
 

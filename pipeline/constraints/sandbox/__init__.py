@@ -8,23 +8,7 @@ resource limits), `programs.py` (load and evaluate), `runtime.py` (the restricte
 `batched.py`, `batched_numpy.py`, `safe_builtins.py` and `predication.py`. `whitelist.py` is read by
 both sides: the validator (`pipeline.constraints.validate`) and the worker's namespaces.
 
-`Sandbox` and `BatchEvaluator` are loaded from `host` on first use: the validator imports
-`whitelist` from this package and `host` imports the validator, so importing `host` here would make
-a circle.
+The host-side names are exported by `pipeline.constraints` (`Sandbox`, `SandboxConfig`, `EvalResult`,
+...); this package's `__init__` imports nothing, because the worker's modules and `whitelist.py` must
+load without the host side (the validator reads `whitelist` while `host` imports the validator).
 """
-
-from __future__ import annotations
-
-from pipeline.constraints.sandbox.records import EvalResult, Rescore, ResidentInputs, SandboxConfig
-
-__all__ = ["BatchEvaluator", "EvalResult", "Rescore", "ResidentInputs", "Sandbox", "SandboxConfig"]
-_FROM_HOST = ("BatchEvaluator", "Sandbox")
-
-
-def __getattr__(name: str):
-    """`Sandbox` and `BatchEvaluator`, from `host` on first use (PEP 562)."""
-    if name in _FROM_HOST:
-        from pipeline.constraints.sandbox import host  # lazy: host -> validator -> this package (a circle if eager)
-
-        return getattr(host, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
