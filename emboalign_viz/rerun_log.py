@@ -32,6 +32,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from pipeline.core import types as t
+
 APPLICATION_ID = "emboalign_viz"
 FRAME = "frame"  # timeline of rollout and trajectory frames
 ITERATION = "iteration"  # timeline of optimizer iterates

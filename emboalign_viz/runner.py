@@ -14,15 +14,14 @@ from typing import Any
 
 import numpy as np
 
+from emboalign_viz.progress import TerminalProgress
+from emboalign_viz.store import SessionStore
 from pipeline.constraints import export_rekep, import_rekep, parse_program
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.core.types import STAGES
-from pipeline.graph.backends import apply_choice
 from pipeline.graph import StageRecord, Trial
-
-from emboalign_viz.progress import TerminalProgress
-from emboalign_viz.store import SessionStore
+from pipeline.graph.backends import apply_choice
 
 
 def resolve_store(store: Path | None) -> Path:

@@ -14,13 +14,12 @@ from typing import TextIO
 
 import viser
 
-from pipeline.core.config import TASKS
-
 from emboalign_viz.app.opening import demo_state, open_state
 from emboalign_viz.app.robot_link import new_token
 from emboalign_viz.app.server import App, serve
 from emboalign_viz.runner import resolve_store
 from emboalign_viz.store import SessionStore
+from pipeline.core.config import TASKS
 
 LOCALHOST = "127.0.0.1"
 DEFAULT_PORT = 8080

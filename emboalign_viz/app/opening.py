@@ -8,13 +8,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.core.config import PipelineConfig
-from pipeline.graph.trial import Trial
-
 from emboalign_viz.app.restore import trial_from_session
 from emboalign_viz.app.state import AppState
 from emboalign_viz.runner import resolve_store
 from emboalign_viz.store import Session, SessionStore
+from pipeline.core.config import PipelineConfig
+from pipeline.graph.trial import Trial
 
 
 def demo_state(task: str = "stack", seed: int = 0, store: Path | None = None,

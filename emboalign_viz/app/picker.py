@@ -7,10 +7,9 @@ from typing import Callable, Protocol
 
 import viser
 
-from pipeline.core.config import TASKS
-
 from emboalign_viz.app.opening import demo_state, open_state
 from emboalign_viz.app.state import AppState
+from pipeline.core.config import TASKS
 
 
 class StateHost(Protocol):

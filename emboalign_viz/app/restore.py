@@ -11,13 +11,13 @@ from typing import Any
 
 import numpy as np
 
+from emboalign_viz.store.schema import SessionError
 from pipeline.core.types import STAGES
 from pipeline.depth.files import FileDepth
+from pipeline.graph import UPSTREAM, StageRecord, Trial
+from pipeline.graph import fingerprint_of as _fingerprint
 from pipeline.graph.backends import BackendChoice, apply_choice
-from pipeline.graph import UPSTREAM, StageRecord, Trial, fingerprint_of as _fingerprint
 from pipeline.rollouts.folder import FolderVideos
-
-from emboalign_viz.store.schema import SessionError
 
 # Where `emboalign-viz import` stores how the rollout videos were resampled and where they and their
 # depth files live; an imported session's later stages read them back from there.

@@ -16,15 +16,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from emboalign_viz.app.restore import session_calibrated
 from pipeline.execute.controller import execution_from_dispatch
 from pipeline.robot import dispatch as dp
 from pipeline.robot.client import DobotClient
-from pipeline.robot.model import Nova2Model
 from pipeline.robot.codes import ROBOT_MODES, alarm_meaning
+from pipeline.robot.model import Nova2Model
 from pipeline.robot.sim_loop import attach_tabletop
 from pipeline.robot.simulator import HOME_Q_RAD, SimController
-
-from emboalign_viz.app.restore import session_calibrated
 
 Listener = Callable[[str], None]
 SOURCES = {"simulated controller": "simulated-controller", "real robot": "real-robot"}

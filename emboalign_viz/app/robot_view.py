@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import trimesh
 
-from pipeline.robot.model import LINK_CAPSULES
 from pipeline.core.types import Camera
+from pipeline.robot.model import LINK_CAPSULES
 
 ROBOT_RGB = (70, 130, 220)
 GRIPPER_RGB = (200, 200, 210)

@@ -19,12 +19,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from emboalign_viz.app.program_edits import apply_edit
+from emboalign_viz.runner import SessionRecorder
 from pipeline.core.context import StageContext
 from pipeline.core.types import STAGE_TITLES, STAGES
 from pipeline.graph import StageRecord, Trial
-
-from emboalign_viz.app.program_edits import apply_edit
-from emboalign_viz.runner import SessionRecorder
 
 # What a listener is told changed: "stages" (records, running stage, progress), "outputs" (a stage
 # produced a new output: panels that show data redraw) or "closed".

@@ -13,13 +13,13 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from pipeline.constraints import Sandbox
-from pipeline.core.config import TASKS, PipelineConfig
-from pipeline.graph.ablation import VARIANTS, roc_auc, rollout_rows, run_variants
-
+from emboalign_viz.bench.defects import roc_auc, rollout_rows
 from emboalign_viz.bench.optimize import bench_optimize
 from emboalign_viz.bench.rescore import bench_rescore
 from emboalign_viz.runner import run_headless
+from pipeline.constraints import Sandbox
+from pipeline.core.config import TASKS, PipelineConfig
+from pipeline.graph.ablation import VARIANTS, run_variants
 
 SHORT = {"stack": "Stack", "press": "Press", "hammer": "Ham.", "place-securely": "Place",
          "open-lid": "Open", "pour": "Pour"}

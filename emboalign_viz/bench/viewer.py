@@ -27,9 +27,8 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
-from pipeline.core.config import PipelineConfig
-
 from emboalign_viz.app.opening import demo_state
+from pipeline.core.config import PipelineConfig
 
 TARGET_APPLY_MS = 150.0
 TARGET_FPS = 20.0

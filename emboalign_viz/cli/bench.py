@@ -5,11 +5,10 @@ from __future__ import annotations
 import contextlib
 import sys
 
-from pipeline.core.config import TASKS
-
 from emboalign_viz.bench.tasks import bench_optimize_cli, bench_rescore_cli, bench_tasks, format_bench_tasks
 from emboalign_viz.bench.viewer import bench_viewer
 from emboalign_viz.cli.common import UsageError, print_json
+from pipeline.core.config import TASKS
 
 
 def cmd_bench(args) -> int:

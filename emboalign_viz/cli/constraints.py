@@ -8,10 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.constraints import check_program
-
 from emboalign_viz.cli.common import UsageError, print_json
 from emboalign_viz.runner import export_program_rekep
+from pipeline.constraints import check_program
 
 
 def cmd_constraints(args) -> int:

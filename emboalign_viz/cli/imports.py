@@ -20,6 +20,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from emboalign_viz.app.restore import ROLLOUTS_JSON
+from emboalign_viz.cli.common import backend_choice_from_args, print_json
+from emboalign_viz.progress import TerminalProgress
+from emboalign_viz.runner import SessionRecorder, load_program_file, resolve_store
+from emboalign_viz.store import SessionStore
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.depth.files import FileDepth
@@ -27,12 +32,6 @@ from pipeline.graph.backends import apply_choice
 from pipeline.graph.trial import Trial
 from pipeline.observation.files import SceneImportError, depth_points, load_scene
 from pipeline.rollouts.folder import FolderVideos
-
-from emboalign_viz.app.restore import ROLLOUTS_JSON
-from emboalign_viz.cli.common import backend_choice_from_args, print_json
-from emboalign_viz.progress import TerminalProgress
-from emboalign_viz.runner import SessionRecorder, load_program_file, resolve_store
-from emboalign_viz.store import SessionStore
 
 SCENE_JSON = "import/scene.json"
 

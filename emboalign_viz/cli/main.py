@@ -12,8 +12,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from pipeline.core.config import FALLBACKS, SCOPE_MODES, TASKS
-
 from emboalign_viz.cli.bench import cmd_bench
 from emboalign_viz.cli.common import UsageError
 from emboalign_viz.cli.constraints import cmd_constraints
@@ -23,6 +21,7 @@ from emboalign_viz.cli.report import cmd_report
 from emboalign_viz.cli.run import cmd_run
 from emboalign_viz.cli.session import cmd_session
 from emboalign_viz.store import SessionError
+from pipeline.core.config import FALLBACKS, SCOPE_MODES, TASKS
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:

@@ -15,15 +15,15 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from emboalign_viz.app.restore import session_calibrated, trial_from_session
+from emboalign_viz.cli.common import UsageError, print_json
+from emboalign_viz.store import Session
 from pipeline.execute.controller import execution_from_dispatch
+
 # Modules, not names: tests replace `dispatch.DispatchConfig` and `simulator.robot_sim_main`.
 from pipeline.robot import dispatch, simulator
 from pipeline.robot.client import DobotClient, DobotConnectionError, DobotTimeout
 from pipeline.robot.model import Nova2Model
-
-from emboalign_viz.app.restore import session_calibrated, trial_from_session
-from emboalign_viz.cli.common import UsageError, print_json
-from emboalign_viz.store import Session
 
 
 def cmd_robot_sim(args) -> int:

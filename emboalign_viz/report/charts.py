@@ -9,7 +9,12 @@ import cv2
 import numpy as np
 
 from emboalign_viz.report.model import (
-    BREAKDOWN_MODES, MODE_LABELS, TASK_LABELS, UNLABELLED, FailureBreakdown, SuccessTable,
+    BREAKDOWN_MODES,
+    MODE_LABELS,
+    TASK_LABELS,
+    UNLABELLED,
+    FailureBreakdown,
+    SuccessTable,
 )
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX

@@ -7,7 +7,13 @@ import io
 from typing import Any
 
 from emboalign_viz.report.model import (
-    BREAKDOWN_MODES, MODE_LABELS, TASK_LABELS, FailureBreakdown, Report, SuccessTable, Trial,
+    BREAKDOWN_MODES,
+    MODE_LABELS,
+    TASK_LABELS,
+    FailureBreakdown,
+    Report,
+    SuccessTable,
+    Trial,
 )
 
 

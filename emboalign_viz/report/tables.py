@@ -11,7 +11,13 @@ from collections import Counter
 from typing import Iterable, Sequence
 
 from emboalign_viz.report.model import (
-    BREAKDOWN_MODES, OTHER_TASK, Cell, FailureBreakdown, SuccessRow, SuccessTable, Trial,
+    BREAKDOWN_MODES,
+    OTHER_TASK,
+    Cell,
+    FailureBreakdown,
+    SuccessRow,
+    SuccessTable,
+    Trial,
 )
 from pipeline.core.config import TASKS
 

@@ -22,7 +22,12 @@ from emboalign_viz.store import values
 from emboalign_viz.store.atomic import atomic_write_bytes, atomic_write_json, read_json
 from emboalign_viz.store.records import SessionSummary, StageRecord, jsonable, output_summary
 from emboalign_viz.store.schema import (
-    NAME_PATTERN, ORIGINS, STATES, VERDICT_SOURCES, SessionError, check_manifest,
+    NAME_PATTERN,
+    ORIGINS,
+    STATES,
+    VERDICT_SOURCES,
+    SessionError,
+    check_manifest,
 )
 from pipeline.core.config import PipelineConfig
 from pipeline.core.types import STAGES, Verdict

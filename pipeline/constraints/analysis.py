@@ -18,7 +18,12 @@ from typing import Any
 
 import pipeline.constraints.sandbox.whitelist as W
 from pipeline.constraints.validate import (
-    REFUSED, FunctionValidator, ProgramError, check_identifier, reserved_names, validate_signature,
+    REFUSED,
+    FunctionValidator,
+    ProgramError,
+    check_identifier,
+    reserved_names,
+    validate_signature,
 )
 
 MAX_SOURCE_CHARS = 200_000

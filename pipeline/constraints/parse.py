@@ -11,9 +11,8 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from pipeline.core.types import ConstraintProgram, ConstraintSpec
-
 from pipeline.constraints.analysis import analyze, transitive_calls
+from pipeline.core.types import ConstraintProgram, ConstraintSpec
 
 REKEP_NAME = re.compile(r"^stage(\d+)_(subgoal|path)_constraint(\d+)$")
 STAGE_PREFIX = re.compile(r"^stage(\d+)_")

@@ -19,10 +19,9 @@ import re
 import tempfile
 from pathlib import Path
 
-from pipeline.core.types import ConstraintProgram
-
 from pipeline.constraints.analysis import analyze
 from pipeline.constraints.parse import REKEP_NAME
+from pipeline.core.types import ConstraintProgram
 
 FILE_RE = re.compile(r"^stage(\d+)_(subgoal|path)_constraints\.txt$")
 

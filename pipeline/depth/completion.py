@@ -17,7 +17,6 @@ import numpy as np
 from pipeline.core.types import Camera, Track2D, Track3D
 from pipeline.retarget.rigid import kabsch
 
-
 SEEN, OCCLUDED, VANISHED, HELD = 0, 1, 2, 3  # what Track3D.fill records per (t, k)
 
 

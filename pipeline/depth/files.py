@@ -22,8 +22,8 @@ import numpy as np
 
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
-from pipeline.observation.files import SceneImportError
 from pipeline.core.types import Rollout
+from pipeline.observation.files import SceneImportError
 from pipeline.rollouts.frames import crop_resize, natural_key, resample_plan
 
 FRAME_EXTENSIONS = (".npy", ".png")

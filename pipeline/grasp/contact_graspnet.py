@@ -60,8 +60,8 @@ import numpy as np
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.core.geometry import invert_pose, transform_points
-from pipeline.grasp.base import GraspError
 from pipeline.core.types import Grasp
+from pipeline.grasp.base import GraspError
 
 CGN_GRIPPER_DEPTH = 0.1034  # metres from the Panda hand's base to the fingertip centre (Contact-GraspNet)
 

@@ -16,8 +16,8 @@ from scipy.spatial import cKDTree
 
 from pipeline.core.context import StageContext
 from pipeline.core.geometry import make_pose
-from pipeline.grasp.base import GraspError
 from pipeline.core.types import Grasp
+from pipeline.grasp.base import GraspError
 
 
 @dataclass(frozen=True)

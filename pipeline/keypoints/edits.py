@@ -19,9 +19,9 @@ from typing import Sequence
 
 import numpy as np
 
+from pipeline.core.types import Keypoints, Observation
 from pipeline.depth.lifting import backproject
 from pipeline.keypoints.proposal import annotate_keypoints, robust_depth
-from pipeline.core.types import Keypoints, Observation
 
 EDIT_BACKEND = "user-edit"
 DEPTH_WINDOW = 5  # side of the window whose median valid mask depth lifts an edited keypoint

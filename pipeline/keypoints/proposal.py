@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 
 from pipeline.core.context import StageContext
-from pipeline.depth.lifting import backproject
 from pipeline.core.types import Keypoints, Observation
+from pipeline.depth.lifting import backproject
 
 BACKEND = "embedded:mask-proposal"
 

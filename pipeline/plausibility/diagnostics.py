@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 
 from pipeline.core.context import StageContext
-from pipeline.tracking.embedded import LKConfig, lk_step
 from pipeline.core.types import Diagnostics, Observation, Rollout
+from pipeline.tracking.embedded import LKConfig, lk_step
 
 
 @dataclass(frozen=True)

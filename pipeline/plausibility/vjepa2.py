@@ -37,11 +37,10 @@ import torch.nn.functional as F
 
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
-from pipeline.plausibility.eq3 import PlausibilityBackend, cosine_discrepancy
-from pipeline.plausibility.embedded import EmbeddedPlausibility, EmbeddedPlausibilityConfig
-from pipeline.plausibility.eq3 import anchor_indices as _anchor_indices
-from pipeline.plausibility.eq3 import common_length
 from pipeline.core.types import Plausibility, RolloutSet
+from pipeline.plausibility.embedded import EmbeddedPlausibility, EmbeddedPlausibilityConfig
+from pipeline.plausibility.eq3 import PlausibilityBackend, common_length, cosine_discrepancy
+from pipeline.plausibility.eq3 import anchor_indices as _anchor_indices
 
 DEFAULT_CHECKPOINT = "facebook/vjepa2-vitl-fpc64-256"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

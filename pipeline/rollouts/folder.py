@@ -17,12 +17,10 @@ import numpy as np
 
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
-from pipeline.observation.files import SceneImportError
 from pipeline.core.types import Observation, Rollout, RolloutSet
 from pipeline.core.video import decode_mp4, encode_mp4
+from pipeline.observation.files import SceneImportError
 from pipeline.rollouts.frames import DEFAULT_FPS, VIDEO_EXTENSIONS, crop_resize, natural_key, resample_plan
-
-
 
 # ----------------------------------------------------------------------------------------------
 # Reading videos

@@ -10,8 +10,8 @@ from typing import Protocol
 
 import numpy as np
 
-from pipeline.selection.eq5 import rollout_end_effector
 from pipeline.core.types import ConstraintProgram, RolloutCost, Track3D
+from pipeline.selection.eq5 import rollout_end_effector
 
 
 def grasped_mask(program: ConstraintProgram, instance_ids: np.ndarray) -> np.ndarray:

@@ -10,12 +10,12 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.core.types import Verdict
 from pipeline.sim import _geometry as geo
 from pipeline.sim import _motion as mo
 from pipeline.sim._render import GRIPPER_OPEN, gripper_boxes
 from pipeline.sim._script import releases
 from pipeline.sim._world import WorldSpec, arm_pose
-from pipeline.core.types import Verdict
 
 SUCCESS_THRESHOLDS: dict[str, dict[str, float]] = {
     "stack": {"max_xy_offset_m": 0.02, "max_height_gap_m": 0.01, "max_tilt_deg": 10.0, "max_red_moved_m": 0.02},

@@ -14,7 +14,6 @@ from pipeline.sim import _motion as mo
 from pipeline.sim._render import GRIPPER_OPEN
 from pipeline.sim._world import WorldSpec
 
-
 APPROACH_HEIGHT = 0.50  # the gripper starts this far above its grasp, out of the camera's view
 
 

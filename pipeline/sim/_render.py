@@ -17,9 +17,9 @@ import cv2
 import numpy as np
 
 from pipeline.core.native import ensure_native_libraries
+from pipeline.core.types import Observation
 from pipeline.sim import _geometry as geo
 from pipeline.sim._world import TABLE_X, TABLE_Y, WorldSpec
-from pipeline.core.types import Observation
 
 ensure_native_libraries()
 import open3d as o3d  # noqa: E402

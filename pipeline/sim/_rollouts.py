@@ -11,12 +11,12 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.core.config import TASKS
 from pipeline.core.context import StageContext
+from pipeline.sim._primitives import Motion
 from pipeline.sim._render import FrameState, renderer_for
 from pipeline.sim._script import DEFECTS, LABELS, script_rollout
-from pipeline.sim._primitives import Motion
 from pipeline.sim._world import WorldSpec
-from pipeline.core.config import TASKS
 
 
 @dataclass(frozen=True, eq=False)

@@ -9,9 +9,9 @@ import numpy as np
 
 from pipeline.sim import _geometry as geo
 from pipeline.sim import _motion as mo
-from pipeline.sim._render import GRIPPER_OPEN
 from pipeline.sim import _primitives as pr
 from pipeline.sim._primitives import APPROACH_HEIGHT, DOWN, Motion
+from pipeline.sim._render import GRIPPER_OPEN
 from pipeline.sim._world import WorldSpec, arm_pose
 
 DEFECTS: tuple[str, ...] = ("deformation", "disappearance", "misplacement", "wrong-object", "teleport",

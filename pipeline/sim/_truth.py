@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.core.types import Keypoints
 from pipeline.sim import _geometry as geo
 from pipeline.sim._rollouts import SimPrivate
 from pipeline.sim._world import WorldSpec
-from pipeline.core.types import Keypoints
 
 
 def keypoint_tracks(world: WorldSpec, private: SimPrivate, i: int, keypoints: Keypoints,

@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 
 from pipeline.core.config import TASKS
-from pipeline.sim import _geometry as geo
 from pipeline.core.types import Camera
+from pipeline.sim import _geometry as geo
 
 # Camera: fixed, looking down at the workspace from in front of the robot.
 CAMERA_EYE = (0.84, 0.02, 0.50)

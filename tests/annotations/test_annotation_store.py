@@ -9,7 +9,13 @@ from dataclasses import replace
 import pytest
 
 from emboalign_viz.store.annotations import (
-    DB_NAME, FAILURE_MODES, SCHEMA_VERSION, Annotation, AnnotationError, AnnotationStore, annotation_context,
+    DB_NAME,
+    FAILURE_MODES,
+    SCHEMA_VERSION,
+    Annotation,
+    AnnotationError,
+    AnnotationStore,
+    annotation_context,
 )
 from emboalign_viz.store.sessions import SessionStore
 from pipeline.core.config import PipelineConfig

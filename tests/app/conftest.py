@@ -17,7 +17,6 @@ import viser
 from emboalign_viz.app.server import serve
 from emboalign_viz.app.state import AppState
 from emboalign_viz.store.sessions import SessionStore
-
 from tests.app.synthetic_trial import SyntheticTrial
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from emboalign_viz.store.annotations import Annotation, AnnotationStore
 from emboalign_viz.app.server import ClientView
+from emboalign_viz.store.annotations import Annotation, AnnotationStore
 from emboalign_viz.store.sessions import SessionStore
 from tests.app.synthetic_trial import SyntheticTrial
 

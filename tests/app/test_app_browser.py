@@ -7,14 +7,11 @@ import time
 import numpy as np
 import pytest
 
-from pipeline.core.config import PipelineConfig
-from pipeline.core.types import STAGES
-
 from emboalign_viz.app.opening import demo_state
 from emboalign_viz.app.server import serve
-
+from pipeline.core.config import PipelineConfig
+from pipeline.core.types import STAGES
 from tests.app.synthetic_trial import open_page, wait_for
-
 
 pytestmark = pytest.mark.browser
 

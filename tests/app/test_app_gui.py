@@ -7,15 +7,13 @@ import io
 import numpy as np
 import pytest
 
-from pipeline.core.types import STAGES
-
 from emboalign_viz.app import launch
 from emboalign_viz.app.panels.rollouts import option_label, rollout_rows
 from emboalign_viz.app.panels.scene import CLOUD, SHORTCUTS
 from emboalign_viz.app.restore import trial_from_session
 from emboalign_viz.app.server import ClientView
 from emboalign_viz.store.sessions import SessionStore
-
+from pipeline.core.types import STAGES
 from tests.app.synthetic_trial import SyntheticTrial, wait_for
 
 

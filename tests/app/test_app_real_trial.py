@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-from pipeline.core.config import PipelineConfig
-from pipeline.core.types import STAGES
-from pipeline.keypoints.edits import swap_keypoints
-
 from emboalign_viz.app.opening import demo_state
 from emboalign_viz.app.panels.stages import STATE_LABELS
 from emboalign_viz.app.restore import stale_in_session, trial_from_session
@@ -13,6 +9,9 @@ from emboalign_viz.app.server import serve
 from emboalign_viz.app.state import AppState
 from emboalign_viz.runner import run_headless
 from emboalign_viz.store import Session
+from pipeline.core.config import PipelineConfig
+from pipeline.core.types import STAGES
+from pipeline.keypoints.edits import swap_keypoints
 
 SMALL = dict(n_rollouts=6, n_frames=24)
 

@@ -7,9 +7,7 @@ import time
 import pytest
 
 from emboalign_viz.store.annotations import AnnotationStore
-from tests.app.synthetic_trial import wait_for
-from tests.app.synthetic_trial import open_page
-
+from tests.app.synthetic_trial import open_page, wait_for
 
 pytestmark = pytest.mark.browser
 

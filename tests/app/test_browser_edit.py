@@ -12,15 +12,12 @@ import time
 import numpy as np
 import pytest
 
-from pipeline.core.config import PipelineConfig
-
 from emboalign_viz.app.opening import demo_state
 from emboalign_viz.app.program_edits import ProgramEdit
 from emboalign_viz.app.server import serve
-
+from pipeline.core.config import PipelineConfig
 from tests.app.synthetic_trial import open_page, wait_for
 from tests.app.test_constraints_panel import rejecting_constraint
-
 
 pytestmark = pytest.mark.browser
 

@@ -6,12 +6,10 @@ import time
 
 import pytest
 
+from emboalign_viz.app.opening import demo_state
+from emboalign_viz.app.server import serve
 from pipeline.core.config import PipelineConfig
 from pipeline.robot.dispatch import DispatchConfig
-
-from emboalign_viz.app.server import serve
-from emboalign_viz.app.opening import demo_state
-
 from tests.app.synthetic_trial import open_page, wait_for
 
 pytestmark = pytest.mark.browser

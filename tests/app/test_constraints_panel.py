@@ -10,15 +10,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core.config import PipelineConfig
-
 from emboalign_viz.app.opening import demo_state
 from emboalign_viz.app.panels.annotate import label_context
 from emboalign_viz.app.program_edits import ProgramEdit, original_program, unified_diff
 from emboalign_viz.app.server import serve
 from emboalign_viz.store import Session
 from emboalign_viz.store.annotations import Annotation, AnnotationStore, annotation_context
-
+from pipeline.core.config import PipelineConfig
 from tests.app.synthetic_trial import wait_for
 
 EDITED = '''def above(end_effector, keypoints):

@@ -7,15 +7,13 @@ import time
 import numpy as np
 import pytest
 
+from emboalign_viz.app.server import ClientView, serve
+from emboalign_viz.app.state import AppState
+from emboalign_viz.store.sessions import SessionStore
 from pipeline.core.config import PipelineConfig
 from pipeline.graph.trial import Trial
 from pipeline.robot.dispatch import DispatchConfig
 from pipeline.sim import make_world
-
-from emboalign_viz.app.server import ClientView, serve
-from emboalign_viz.app.state import AppState
-from emboalign_viz.store.sessions import SessionStore
-
 from tests.app.synthetic_trial import wait_for
 
 CFG = PipelineConfig(n_rollouts=6, n_frames=24, seed=3)  # seed 0 accepts no rollout at N = 6, T = 24

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.core.types import Camera
-
 from emboalign_viz.app.image_pick import camera_image_plane, pixel_from_ray
+from pipeline.core.types import Camera
 
 
 def _camera() -> Camera:

@@ -8,14 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
+from emboalign_viz.app.restore import trial_from_session
 from pipeline.core.config import PipelineConfig
 from pipeline.core.types import STAGES
 from pipeline.depth.lifting import backproject
 from pipeline.graph.trial import Trial
 from pipeline.keypoints import edits as ke
-
-from emboalign_viz.app.restore import trial_from_session
-
 from tests.app.synthetic_trial import SyntheticTrial
 
 DOWNSTREAM = ("constraints", "tracking", "depth", "selection", "grasp", "retarget", "optimize", "execute")

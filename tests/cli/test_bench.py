@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import json
 
+from emboalign_viz.bench.defects import roc_auc
 from emboalign_viz.bench.tasks import bench_tasks, defect_statistics, format_bench_tasks
 from emboalign_viz.cli.main import main
 from emboalign_viz.store.sessions import SessionStore
-from pipeline.graph.ablation import VARIANTS, roc_auc
+from pipeline.graph.ablation import VARIANTS
 
 
 def test_roc_auc_counts_pairs():

@@ -8,11 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.core.config import PipelineConfig
-
 from emboalign_viz.cli.main import main
 from emboalign_viz.runner import run_headless
 from emboalign_viz.store import SessionStore, validate_session
+from pipeline.core.config import PipelineConfig
 
 
 def _last_json(out: str) -> dict:

@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from emboalign_viz.bench.rescore import BENCH_METADATA, BENCH_PROGRAM, _loop_values, _rollouts, _source
 from pipeline.constraints import (
     check_program,
     export_rekep,
@@ -17,7 +18,6 @@ from pipeline.constraints import (
     scope_mask,
     spatial_cost,
 )
-from emboalign_viz.bench.rescore import BENCH_METADATA, BENCH_PROGRAM, _loop_values, _rollouts, _source
 
 HELPERS = '''
 def midpoint(a, b):

@@ -10,9 +10,9 @@ import time
 import numpy as np
 import pytest
 
+from emboalign_viz.bench.rescore import BENCH_METADATA, _body_edit_source, _loop_values, _rollouts, _source
 from pipeline.constraints import Sandbox, SandboxConfig, parse_program, scope_mask, spatial_cost, spatial_costs
 from pipeline.constraints.analysis import analyze
-from emboalign_viz.bench.rescore import BENCH_METADATA, _body_edit_source, _loop_values, _rollouts, _source
 from pipeline.core.types import RolloutCost, Violation
 
 N, T, K = 5, 9, 12

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from pipeline.core.config import PipelineConfig
-from pipeline.graph.trial import Trial
 from pipeline.core.types import STAGES
+from pipeline.graph.trial import Trial
 
 SMALL = dict(n_rollouts=6, n_frames=24)
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.graph.backends import BackendChoice, Lazy, apply_choice
 from pipeline.core.config import PipelineConfig
+from pipeline.graph.backends import BackendChoice, Lazy, apply_choice
 from pipeline.graph.trial import Trial
 
 SMALL = PipelineConfig(n_rollouts=3, n_frames=12)

@@ -14,8 +14,8 @@ import torch
 
 import pipeline.tracking.cotracker3 as ct
 from pipeline.core.context import StageContext
-from pipeline.tracking.cotracker3 import CoTracker3, CoTrackerConfig, CoTrackerUnavailable, support_points
 from pipeline.core.types import Rollout
+from pipeline.tracking.cotracker3 import CoTracker3, CoTrackerConfig, CoTrackerUnavailable, support_points
 
 T, H, W = 12, 48, 64
 FLOW = np.array([1.5, -0.5])  # pixels per frame

@@ -10,8 +10,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from pipeline.depth.depth_anything import DepthAnythingConfig, DepthAnythingV2Depth, da_input_size
-from pipeline.depth.command import ExternalDepthConfig, ExternalVideoDepth
+from pipeline.core.model_io import ExternalCommandError, WeightsMissing
+from pipeline.core.types import Rollout
 from pipeline.depth.calibration import (
     calibrate_inverse_depth,
     inverse_to_depth,
@@ -19,8 +19,8 @@ from pipeline.depth.calibration import (
     robust_line,
     tie_frames,
 )
-from pipeline.core.model_io import ExternalCommandError, WeightsMissing
-from pipeline.core.types import Rollout
+from pipeline.depth.command import ExternalDepthConfig, ExternalVideoDepth
+from pipeline.depth.depth_anything import DepthAnythingConfig, DepthAnythingV2Depth, da_input_size
 
 H, W = 48, 64
 

@@ -15,9 +15,9 @@ from pipeline.core.context import Cancelled, StageContext
 from pipeline.core.model_io import ExternalCommandError, WeightsMissing
 from pipeline.core.types import Camera, Observation
 from pipeline.core.video import decode_mp4
-from pipeline.rollouts.wan import WanI2VConfig, WanI2VGenerator, generation_size, wan_frame_rules
 from pipeline.rollouts.command import ExternalCommandVideos, ExternalVideosConfig
 from pipeline.rollouts.frames import resample_frames
+from pipeline.rollouts.wan import WanI2VConfig, WanI2VGenerator, generation_size, wan_frame_rules
 
 H, W = 48, 64
 
@@ -61,8 +61,7 @@ def test_generation_size_keeps_aspect_near_max_area() -> None:
 
 def test_generated_frames_fit_the_observation_like_folder_videos() -> None:
     """A 2:1 clip becomes a 4:3 observation by a centre crop (no stretch), the FolderVideos rule."""
-    from pipeline.rollouts.frames import apply_plan, resample_plan
-    from pipeline.rollouts.frames import fit_to_observation
+    from pipeline.rollouts.frames import apply_plan, fit_to_observation, resample_plan
 
     clip = np.zeros((9, 100, 200, 3), np.uint8)
     clip[:, :, :33] = 255  # a white band on the left: cropped away

@@ -7,8 +7,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pipeline.plausibility.embedded import EmbeddedPlausibility, EmbeddedPlausibilityConfig
 from pipeline.core.types import Rollout, RolloutSet
+from pipeline.plausibility.embedded import EmbeddedPlausibility, EmbeddedPlausibilityConfig
 from pipeline.plausibility.vjepa2 import (
     DEFAULT_CHECKPOINT,
     VJEPA2Plausibility,

@@ -16,13 +16,13 @@ import pytest
 from emboalign_viz.runner import SessionRecorder
 from emboalign_viz.store.sessions import SessionStore
 from pipeline.constraints import check_program, parse_program
-from pipeline.core.config import PipelineConfig
-from pipeline.core.context import StageContext
 from pipeline.constraints.base import VlmAnswer
-from pipeline.graph.trial import Trial
-from pipeline.core.types import Camera, Keypoints, Observation
 from pipeline.constraints.openai import OpenAIChatConfig, OpenAIChatVLM, VlmError
 from pipeline.constraints.prompt import EXAMPLE_PROGRAM, build_prompt, extract_program
+from pipeline.core.config import PipelineConfig
+from pipeline.core.context import StageContext
+from pipeline.core.types import Camera, Keypoints, Observation
+from pipeline.graph.trial import Trial
 
 KEY = "sk-test-0123456789abcdef"
 MODEL = "test-vlm-7b"

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.depth.completion import HELD, SEEN, VANISHED, complete_tracks
 from pipeline.core.types import Camera, DepthFit, Track2D, Track3D
+from pipeline.depth.completion import HELD, SEEN, VANISHED, complete_tracks
 
 
 def test_keypoint_lost_under_an_occluder_is_not_called_vanished_when_carried_away():

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.depth.lifting import backproject, fit_affine, lift, project, sample_depth
-from pipeline.depth.embedded import EmbeddedDepth, EmbeddedDepthConfig
 from pipeline.core.types import Rollout, Track2D
+from pipeline.depth.embedded import EmbeddedDepth, EmbeddedDepthConfig
+from pipeline.depth.lifting import backproject, fit_affine, lift, project, sample_depth
 from tests.perception import _synth as S
 
 T = 6

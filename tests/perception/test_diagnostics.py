@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.plausibility.diagnostics import diagnose
 from pipeline.core.types import Rollout
+from pipeline.plausibility.diagnostics import diagnose
 from tests.perception import _synth as S
 
 T = 24

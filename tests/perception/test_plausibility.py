@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.plausibility.eq3 import cosine_discrepancy, s_vis_from_latents
 from pipeline.plausibility.embedded import (
     EmbeddedPlausibility,
     EmbeddedPlausibilityConfig,
     linear_extrapolation_weights,
 )
+from pipeline.plausibility.eq3 import cosine_discrepancy, s_vis_from_latents
 from tests.perception import _synth as S
 
 T = 48

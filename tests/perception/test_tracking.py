@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from pipeline.core.context import Cancelled, StageContext
-from pipeline.tracking.embedded import LKConfig, LucasKanadeTracker
 from pipeline.core.types import Rollout
+from pipeline.tracking.embedded import LKConfig, LucasKanadeTracker
 from tests.perception import _synth as S
 
 T = 48

@@ -3,12 +3,11 @@ each refusal, a dropped link, an emergency stop with recovery, a tracking deviat
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import json
 import socket
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest

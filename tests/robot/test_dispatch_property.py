@@ -4,9 +4,8 @@ is refused before a single command is sent."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import dataclasses
+from dataclasses import replace
 
 import numpy as np
 import pytest

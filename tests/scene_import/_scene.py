@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 
 from pipeline.constraints.embedded import recorded_program
-from pipeline.sim import generate_rollouts, make_world, observe, rendered_depth
 from pipeline.core.types import Observation
+from pipeline.sim import generate_rollouts, make_world, observe, rendered_depth
 
 
 @dataclass

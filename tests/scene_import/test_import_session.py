@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from emboalign_viz.app.restore import trial_from_session
-from emboalign_viz.cli.main import main
 from emboalign_viz.cli.imports import import_scene
+from emboalign_viz.cli.main import main
 from emboalign_viz.store import Session, validate_session
 from pipeline.observation.files import SceneImportError
 
@@ -157,8 +157,8 @@ def test_an_imported_session_in_the_app_runs_all_and_every_panel_draws(scene, ro
     """The app on an imported session (no simulator world): Run all, then every panel of a view updates."""
     import viser
 
-    from emboalign_viz.app.server import serve
     from emboalign_viz.app.opening import open_state
+    from emboalign_viz.app.server import serve
 
     videos, depth = rollout_files
     res = import_scene(**_args(scene, tmp_path, extrinsics=scene.T_txt, masks=scene.masks, rollouts=videos,

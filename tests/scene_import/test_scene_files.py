@@ -10,7 +10,13 @@ import pytest
 
 from pipeline.keypoints.proposal import propose_keypoints
 from pipeline.observation.files import (
-    SceneImportError, depth_points, load_scene, read_depth, read_extrinsics, read_intrinsics, read_masks,
+    SceneImportError,
+    depth_points,
+    load_scene,
+    read_depth,
+    read_extrinsics,
+    read_intrinsics,
+    read_masks,
 )
 
 

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from pipeline.core.context import StageContext
-from pipeline.depth.files import FileDepth
-from pipeline.observation.files import SceneImportError
 from pipeline.core.types import Rollout
 from pipeline.core.video import decode_mp4
+from pipeline.depth.files import FileDepth
+from pipeline.observation.files import SceneImportError
 from pipeline.rollouts.folder import FolderVideos, probe_video
 from pipeline.rollouts.frames import adjust_K, apply_plan, resample_plan
 from tests.scene_import._scene import write_video

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.core.types import Keypoints, Observation
 from pipeline.sim._rollouts import SimPrivate
 from pipeline.sim._truth import keypoint_tracks
 from pipeline.sim._world import WorldSpec
-from pipeline.core.types import Keypoints, Observation
 
 
 def simple_keypoints(obs: Observation) -> Keypoints:

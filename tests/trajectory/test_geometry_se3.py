@@ -5,6 +5,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.core import geometry as geo
+
+
 def test_rotvec_matrix_round_trip_and_scipy_agreement():
     rng = np.random.default_rng(0)
     rv = rng.normal(size=(20, 3))

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from pipeline.core.geometry import is_rotation
-from pipeline.grasp.embedded import AntipodalConfig, AntipodalGrasp, estimate_normals
-from pipeline.grasp.base import GraspError, object_points
 from pipeline.core.types import Camera, Observation
+from pipeline.grasp.base import GraspError, object_points
+from pipeline.grasp.embedded import AntipodalConfig, AntipodalGrasp, estimate_normals
 
 
 def box_cloud(centre, size, step=0.003):

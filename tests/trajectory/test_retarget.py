@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from pipeline.core.geometry import make_pose, rotvec_to_matrix, transform_points, is_rotation
-from pipeline.retarget.rigid import kabsch, retarget
+from pipeline.core.geometry import is_rotation, make_pose, rotvec_to_matrix, transform_points
 from pipeline.core.types import DepthFit, Grasp, Track3D
+from pipeline.retarget.rigid import kabsch, retarget
 
 
 def _random_pose(rng, scale=1.0):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from pipeline.core.context import StageContext
-from pipeline.selection.eq5 import compress_timesteps, rollout_end_effector, select
 from pipeline.core.types import Diagnostics, Plausibility, RolloutCost, Violation
+from pipeline.selection.eq5 import compress_timesteps, rollout_end_effector, select
 
 EPS = 2e-3
 

@@ -15,6 +15,9 @@ from typing import Callable
 
 import viser
 
+from emboalign_viz.app.opening import open_state
+from emboalign_viz.app.state import AppState
+from emboalign_viz.store import SessionStore
 from emboalign_viz.store.annotations import (
     FAILURE_MODE_LABELS,
     FAILURE_MODES,
@@ -23,9 +26,6 @@ from emboalign_viz.store.annotations import (
     AnnotationError,
     AnnotationStore,
 )
-from emboalign_viz.store import SessionStore
-from emboalign_viz.app.opening import open_state
-from emboalign_viz.app.state import AppState
 
 NONE = "–"
 NO_MODE = "– (not known)"

@@ -16,10 +16,6 @@ from typing import Callable
 import numpy as np
 import viser
 
-from pipeline.constraints import scope_mask, stage_windows
-from pipeline.core.types import ConstraintProgram, ConstraintSpec
-
-from emboalign_viz.app.state import AppState
 from emboalign_viz.app.program_edits import (
     EditResult,
     ProgramEdit,
@@ -29,6 +25,9 @@ from emboalign_viz.app.program_edits import (
     trajectory_values,
     unified_diff,
 )
+from emboalign_viz.app.state import AppState
+from pipeline.constraints import scope_mask, stage_windows
+from pipeline.core.types import ConstraintProgram, ConstraintSpec
 
 DIFF_TARGETS = ("previous version", "original VLM program", "editor draft")
 SERIES_COLORS = {"rollout": "#1f77b4", "xi0": "#2878ff", "xi*": "#ff8c00", "zero": "#999999"}

@@ -17,12 +17,11 @@ from typing import Callable
 import numpy as np
 import viser
 
-from pipeline.core.geometry import matrix_to_quat_wxyz
-from pipeline.robot.dispatch import dry_run_frames, scene_cloud
-
-from emboalign_viz.app.state import AppState
 from emboalign_viz.app.robot_link import SOURCES, RobotLink
 from emboalign_viz.app.robot_view import GRIPPER_CENTRE_TCP, GRIPPER_HALF_EXTENTS, ROBOT_RGB, link_meshes, project_robot
+from emboalign_viz.app.state import AppState
+from pipeline.core.geometry import matrix_to_quat_wxyz
+from pipeline.robot.dispatch import dry_run_frames, scene_cloud
 
 DRY_RUN_FPS = 30.0
 

@@ -15,12 +15,11 @@ import cv2
 import numpy as np
 import viser
 
+from emboalign_viz.app.image_pick import ImagePlane, camera_image_plane, pixel_from_ray
+from emboalign_viz.app.state import AppState
 from pipeline.core.geometry import matrix_to_quat_wxyz
 from pipeline.core.types import STAGE_TITLES, STAGES, Keypoints, Observation
-
 from pipeline.keypoints import edits as ke
-from emboalign_viz.app.state import AppState
-from emboalign_viz.app.image_pick import ImagePlane, camera_image_plane, pixel_from_ray
 
 SCALE = 2  # the image is shown upscaled so that the highlights stay readable
 CROWDED_RGB = (230, 30, 30)

@@ -12,12 +12,11 @@ import threading
 import numpy as np
 import viser
 
-from pipeline.core.geometry import matrix_to_quat_wxyz
-from pipeline.selection.eq5 import format_runs
-from pipeline.core.types import OptimizeResult, Trajectory
-
-from emboalign_viz.app.state import AppState
 from emboalign_viz.app.program_edits import iterate_poses, trajectory_values
+from emboalign_viz.app.state import AppState
+from pipeline.core.geometry import matrix_to_quat_wxyz
+from pipeline.core.types import OptimizeResult, Trajectory
+from pipeline.selection.eq5 import format_runs
 
 ITERATE_COLOR = (220, 0, 220)
 PALETTE = ("#d62728", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")

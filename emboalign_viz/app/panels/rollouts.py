@@ -14,12 +14,11 @@ import cv2
 import numpy as np
 import viser
 
+from emboalign_viz.app.state import AppState
 from pipeline.core.types import Grasp, RolloutCost, Track2D, Track3D
 from pipeline.retarget.rigid import retarget
 from pipeline.selection.eq5 import format_runs
 from pipeline.selection.spatial import grasped_mask
-
-from emboalign_viz.app.state import AppState
 
 STATUS_BGR = {"accepted": (60, 180, 40), "rejected": (50, 60, 220), "not-lifted": (150, 150, 150),
               "fallback": (0, 160, 230), "pending": (120, 120, 120)}

@@ -14,10 +14,9 @@ from typing import Callable
 import numpy as np
 import viser
 
+from emboalign_viz.app.state import SPEEDS, AppState
 from pipeline.core.geometry import matrix_to_quat_wxyz
 from pipeline.core.types import Keypoints, Observation, Trajectory
-
-from emboalign_viz.app.state import SPEEDS, AppState
 
 CLOUD = "/obs/cloud"
 KEYPOINTS = "/obs/keypoints"

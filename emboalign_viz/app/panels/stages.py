@@ -6,9 +6,8 @@ from typing import Callable
 
 import viser
 
-from pipeline.core.types import STAGE_TITLES, STAGES
-
 from emboalign_viz.app.state import AppState, StageRow
+from pipeline.core.types import STAGE_TITLES, STAGES
 
 # How each state reads in the bar (an icon that survives a monochrome screenshot, and the word).
 STATE_LABELS: dict[str, str] = {

@@ -15,15 +15,45 @@ import numpy as np
 try:
     from . import whitelist as W
     from .batched import (
-        Batched, Unbatchable, apply, barray, bclip, bdot, bmatmul, bwhere, contains_batched, elem_ndim, elementwise,
-        flat_axis_op, has_batched, operand, plain_only, reduction, shift_axis,
+        Batched,
+        Unbatchable,
+        apply,
+        barray,
+        bclip,
+        bdot,
+        bmatmul,
+        bwhere,
+        contains_batched,
+        elem_ndim,
+        elementwise,
+        flat_axis_op,
+        has_batched,
+        operand,
+        plain_only,
+        reduction,
+        shift_axis,
     )
     from .safe_builtins import bround
 except ImportError:  # loaded flat by the worker
     import whitelist as W  # type: ignore[no-redef]
     from batched import (
-        Batched, Unbatchable, apply, barray, bclip, bdot, bmatmul, bwhere, contains_batched, elem_ndim, elementwise,
-        flat_axis_op, has_batched, operand, plain_only, reduction, shift_axis,
+        Batched,
+        Unbatchable,
+        apply,
+        barray,
+        bclip,
+        bdot,
+        bmatmul,
+        bwhere,
+        contains_batched,
+        elem_ndim,
+        elementwise,
+        flat_axis_op,
+        has_batched,
+        operand,
+        plain_only,
+        reduction,
+        shift_axis,
     )  # type: ignore[no-redef]
     from safe_builtins import bround  # type: ignore[no-redef]
 

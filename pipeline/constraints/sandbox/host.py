@@ -23,12 +23,11 @@ from collections import OrderedDict
 
 import numpy as np
 
-from pipeline.core.types import ConstraintProgram
-
 from pipeline.constraints.cost import scope_mask, spatial_costs
 from pipeline.constraints.sandbox.compiled import CompiledProgram, compile_program, source_key
 from pipeline.constraints.sandbox.process import WorkerDied, WorkerProcess, WorkerTimedOut
 from pipeline.constraints.sandbox.records import EvalResult, Rescore, ResidentInputs, SandboxConfig
+from pipeline.core.types import ConstraintProgram
 
 _INPUT_IDS = itertools.count(1)
 

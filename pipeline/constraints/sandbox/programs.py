@@ -8,8 +8,8 @@ replies instead of writing them: the request loop owns the pipe.
 """
 
 from __future__ import annotations
-
 import __future__
+
 import math
 import traceback
 import types

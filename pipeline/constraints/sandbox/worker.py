@@ -26,7 +26,6 @@ import sys
 from collections import OrderedDict
 
 import numpy as np
-
 import programs as P  # flat import: this folder is on sys.path
 
 _IN = 0

@@ -223,6 +223,13 @@ class Dispatcher:
             return f"no feedback from the robot: {e}", np.zeros(6), 0
         q, mode = fb.q_actual_rad, int(fb.robot_mode)
         if mode not in (RobotMode.ENABLE, RobotMode.DISABLED):
+            # A packet built just before a ClearError / EnableRobot still says ERROR: the dashboard's
+            # RobotMode() answers after every command before it, so it decides (as wait_done does).
+            try:
+                mode = int(self.client.robot_mode())
+            except (DobotError, DobotTimeout, DobotConnectionError) as e:
+                return f"could not read RobotMode from the dashboard: {e}", q, mode
+        if mode not in (RobotMode.ENABLE, RobotMode.DISABLED):
             name = RobotMode(mode).name if mode in RobotMode._value2member_map_ else str(mode)
             return (f"the robot is in RobotMode {mode} ({name}); it should be enabled and idle (5) or "
                     "disabled (4): clear errors and finish other motions first"), q, mode
