@@ -23,26 +23,32 @@ from pipeline.graph.ablation import VARIANTS, run_variants
 
 SHORT = {"stack": "Stack", "press": "Press", "hammer": "Ham.", "place-securely": "Place",
          "open-lid": "Open", "pour": "Pour"}
+VARIANT_NAMES = {"constraints-only": "Constr.-only", "video-only": "Video-only", "+selection": "+ Selection",
+                 "+opt": "+ Opt"}
 
 
 def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | None = None,
                 base_seed: int = 0, progress=None, n_rollouts: int | None = None,
-                n_frames: int | None = None) -> dict[str, Any]:
-    """Run the four ablation variants on `trials` seeded scenes per task.
+                n_frames: int | None = None, seeds: tuple[int, ...] | None = None) -> dict[str, Any]:
+    """Run the four ablation variants on seeded scenes of each task.
 
-    Each trial runs the full pipeline once with every rollout lifted (the accepted rollout is the
-    same as with sequential lifting; lifting all gives the defect statistics), then the other
-    variants reuse its rollouts, scores and lifting. Sessions are tagged "benchmark".
+    The seeds are `seeds` when given, else the `trials` seeds from `base_seed` (the same seeds for
+    every task). Each trial runs the full pipeline once with every rollout lifted (the accepted
+    rollout is the same as with sequential lifting; lifting all gives the defect statistics), then
+    the other variants reuse its rollouts, scores and lifting. Sessions are tagged "benchmark".
     """
     progress = progress or (lambda text: sys.stderr.write(text + "\n"))
     table: dict[str, dict[str, list[bool]]] = {v: defaultdict(list) for v in VARIANTS}
     rows_all: list[dict[str, Any]] = []
     trials_out: list[dict[str, Any]] = []
     clean_accepted = accepted_trials = 0
+    seeds = tuple(seeds) if seeds is not None else tuple(base_seed + k for k in range(trials))
+    if not seeds:
+        raise ValueError("bench_tasks: no seeds")
+    trials = len(seeds)
     t0 = time.perf_counter()
     for task in tasks:
-        for k in range(trials):
-            seed = base_seed + k
+        for seed in seeds:
             cfg = replace(PipelineConfig(task=task, seed=seed), lift_all=True)
             if n_rollouts is not None:
                 cfg = replace(cfg, n_rollouts=n_rollouts)
@@ -79,14 +85,30 @@ def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | N
     return {
         "tasks": list(tasks),
         "trials": trials,
+        "seeds": list(seeds),
         "table": {v: {t: sum(table[v][t]) for t in tasks} for v in VARIANTS},
         "average": {v: 100.0 * sum(sum(table[v][t]) for t in tasks) / (trials * len(tasks)) for v in VARIANTS},
         "defects": defect_statistics(rows_all),
+        "defects_per_task": {t: defect_statistics([r for r in rows_all if r["task"] == t]) for t in tasks},
         "clean_accepted": {"trials_with_acceptance": accepted_trials, "clean": clean_accepted,
                            "rate": None if accepted_trials == 0 else clean_accepted / accepted_trials},
         "per_trial": trials_out,
         "wall_s": round(time.perf_counter() - t0, 2),
     }
+
+
+def seeds_text(seeds) -> str:
+    """Seeds as printed: runs of consecutive seeds as A-B, the rest comma-separated."""
+    parts: list[str] = []
+    seeds = list(seeds)
+    i = 0
+    while i < len(seeds):
+        j = i
+        while j + 1 < len(seeds) and seeds[j + 1] == seeds[j] + 1:
+            j += 1
+        parts.append(str(seeds[i]) if j == i else f"{seeds[i]}-{seeds[j]}")
+        i = j + 1
+    return ",".join(parts)
 
 
 def defect_statistics(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -119,11 +141,11 @@ def format_bench_tasks(result: dict[str, Any]) -> str:
     tasks = result["tasks"]
     k = result["trials"]
     head = f"{'Variant':<18}" + "".join(f"{SHORT.get(t, t):>8}" for t in tasks) + f"{'Avg.':>9}"
-    lines = [f"Component ablation: successes out of {k} per task (embedded tabletop)", head, "-" * len(head)]
-    names = {"constraints-only": "Constr.-only", "video-only": "Video-only", "+selection": "+ Selection",
-             "+opt": "+ Opt"}
+    seeds = result.get("seeds")
+    where = "" if not seeds else f", seeds {seeds_text(seeds)}"
+    lines = [f"Component ablation: successes out of {k} per task (embedded tabletop{where})", head, "-" * len(head)]
     for v in VARIANTS:
-        lines.append(f"{names[v]:<18}" + "".join(f"{result['table'][v][t]:>6}/{k}" for t in tasks)
+        lines.append(f"{VARIANT_NAMES[v]:<18}" + "".join(f"{result['table'][v][t]:>6}/{k}" for t in tasks)
                      + f"{result['average'][v]:>8.1f}%")
     lines += ["", "Selection against the injected defects (all rollouts lifted):",
               f"{'defect':<18}{'count':>6}{'accepted':>9}{'rej.cost':>9}{'rej.diag':>9}{'ranked<':>8}"
@@ -142,6 +164,17 @@ def format_bench_tasks(result: dict[str, Any]) -> str:
     lines.append(f"accepted rollout was clean in {ca['clean']}/{ca['trials_with_acceptance']} trials with an "
                  f"acceptance ({rate})")
     lines.append(f"wall {result['wall_s']:.0f} s")
+    return "\n".join(lines)
+
+
+def ablation_markdown(result: dict[str, Any]) -> str:
+    """The ablation as a Markdown table shaped like the paper's Table 1 (variants x tasks, then Avg.)."""
+    tasks, k = result["tasks"], result["trials"]
+    lines = ["| Variant | " + " | ".join(SHORT.get(t, t) for t in tasks) + " | Avg. |",
+             "|---|" + "---|" * (len(tasks) + 1)]
+    for v in VARIANTS:
+        lines.append(f"| {VARIANT_NAMES[v]} | " + " | ".join(f"{result['table'][v][t]}/{k}" for t in tasks)
+                     + f" | {result['average'][v]:.1f}% |")
     return "\n".join(lines)
 
 

@@ -1,30 +1,93 @@
-"""`emboalign-viz bench tasks | optimize | rescore | viewer`: the benchmarks."""
+"""`emboalign-viz bench tasks | tracking | optimize | rescore | viewer`: the benchmarks."""
 
 from __future__ import annotations
 
 import contextlib
+import re
 import sys
 
-from emboalign_viz.bench.tasks import bench_optimize_cli, bench_rescore_cli, bench_tasks, format_bench_tasks
+from emboalign_viz.bench.tasks import (
+    ablation_markdown,
+    bench_optimize_cli,
+    bench_rescore_cli,
+    bench_tasks,
+    format_bench_tasks,
+)
+from emboalign_viz.bench.tracking import bench_tracking, format_bench_tracking
 from emboalign_viz.bench.viewer import bench_viewer
 from emboalign_viz.cli.common import UsageError, print_json
 from pipeline.core.config import TASKS
+
+_SEED_PART = re.compile(r"^(\d+)(?:-(\d+))?$")
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """Seeds from `A-B` (inclusive), `A,B,C`, or a mix (`0-4,10`); in the order given, no repeats.
+
+    Raises UsageError naming the bad part (not a non-negative integer, a range that runs backwards,
+    a repeated seed, nothing given).
+    """
+    seeds: list[int] = []
+    parts = [p.strip() for p in str(text).split(",")]
+    if not any(parts):
+        raise UsageError(f"--seeds: expected A-B or a comma-separated list of seeds, got {text!r}")
+    for part in parts:
+        m = _SEED_PART.match(part)
+        if m is None:
+            raise UsageError(f"--seeds: {part!r} is not a seed (a non-negative integer) or a range A-B, in {text!r}")
+        a = int(m.group(1))
+        b = a if m.group(2) is None else int(m.group(2))
+        if b < a:
+            raise UsageError(f"--seeds: range {part!r} runs backwards (expected A <= B)")
+        for s in range(a, b + 1):
+            if s in seeds:
+                raise UsageError(f"--seeds: seed {s} is given twice in {text!r}")
+            seeds.append(s)
+    return tuple(seeds)
+
+
+def parse_tasks(text: str) -> tuple[str, ...]:
+    """`all` or a comma-separated subset of the six tasks; UsageError names an unknown one."""
+    if text.strip() == "all":
+        return TASKS
+    tasks = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [t for t in tasks if t not in TASKS]
+    if bad or not tasks:
+        raise UsageError(f"--tasks: unknown task(s) {bad}; expected all or a subset of {', '.join(TASKS)}")
+    return tasks
 
 
 def cmd_bench(args) -> int:
     """Run the benchmark `args.bench` names and print its result (with --json as one JSON object)."""
     if args.bench == "tasks":
-        tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
-        bad = [t for t in tasks if t not in TASKS]
-        if bad:
-            raise UsageError(f"--tasks: unknown task(s) {bad}; expected a subset of {', '.join(TASKS)}")
-        if args.trials < 1:
-            raise UsageError(f"--trials: expected >= 1, got {args.trials}")
-        result = bench_tasks(tasks=tasks, trials=args.trials, store=args.store, n_rollouts=args.n,
+        tasks = parse_tasks(args.tasks)
+        if args.seeds is not None:
+            seeds = parse_seeds(args.seeds)
+        else:
+            trials = 3 if args.trials is None else args.trials
+            if trials < 1:
+                raise UsageError(f"--trials: expected >= 1, got {trials}")
+            seeds = tuple(range(trials))
+        result = bench_tasks(tasks=tasks, seeds=seeds, store=args.store, n_rollouts=args.n,
                              n_frames=args.frames)
         sys.stdout.write(format_bench_tasks(result) + "\n")
+        if args.markdown:
+            sys.stdout.write("\n" + ablation_markdown(result) + "\n")
         if args.json:
             print_json(result)
+        return 0
+    if args.bench == "tracking":
+        tasks = parse_tasks(args.tasks)
+        seeds = parse_seeds(args.seeds)
+        for name, low in (("n", 1), ("frames", 2)):
+            value = getattr(args, name)
+            if value is not None and value < low:
+                raise UsageError(f"--{name}: expected >= {low}, got {value}")
+        result = bench_tracking(tasks=tasks, seeds=seeds, n_rollouts=args.n, n_frames=args.frames)
+        if args.json:
+            print_json(result)
+        else:
+            sys.stdout.write(format_bench_tracking(result) + "\n")
         return 0
     if args.bench == "viewer":
         if args.json:  # viser prints its banner to stdout; keep stdout one JSON object

@@ -14,6 +14,12 @@ TASKS: tuple[str, ...] = ("stack", "press", "hammer", "place-securely", "open-li
 FALLBACKS: tuple[str, ...] = ("none", "min-cost")
 SCOPE_MODES: tuple[str, ...] = ("scoped", "uniform")
 
+# The Nova 2 controller's ServoJ period and TCP speed limit: the robot plan streams at this period under
+# this limit (pipeline.robot.plan.PlanConfig), and the embedded tabletop's executor samples a motion the
+# same way (pipeline.sim._contact), so both read them from here.
+SERVO_PERIOD_S: float = 0.03
+TCP_SPEED_MAX_M_S: float = 0.25
+
 
 @dataclass(frozen=True)
 class OptimizeConfig:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.core.config import SERVO_PERIOD_S
 from pipeline.core.types import Execution, Verdict
 from pipeline.robot.dispatch import DispatchRecord
 from pipeline.robot.model import Nova2Model
@@ -24,23 +25,29 @@ def _held_interval(record: DispatchRecord) -> tuple[float | None, float | None]:
     return t_close, next((t for t, v in record.gripper_events if v == 0 and t >= t_close), None)
 
 
-def _executed_tcp(record: DispatchRecord, model: Nova2Model, t0: float, t1: float, period: float) -> np.ndarray:
-    """TCP poses (N, 4, 4) of the executed joint stream (feedback), resampled at `period` over [t0, t1]."""
-    t = np.append(np.arange(t0, t1, period), t1)
+def _executed_tcp(record: DispatchRecord, model: Nova2Model, t0: float, t1: float,
+                  period: float) -> tuple[np.ndarray, np.ndarray]:
+    """(times (N,), TCP poses (N, 4, 4)) of the executed joint stream (feedback), resampled at `period` over
+    [t0, t1]."""
+    t = np.arange(t0, t1, period)
+    t = np.append(t, t1) if len(t) == 0 or t1 - t[-1] > 1e-6 else t
     q = np.stack([np.interp(t, record.t_feedback, record.q_feedback[:, j]) for j in range(6)], axis=1)
-    return model.fk_batch(q)
+    return t, model.fk_batch(q)
 
 
 def execution_from_dispatch(trial, record: DispatchRecord, source: str, world=None, *,
-                            model: Nova2Model | None = None, period_s: float = 0.03) -> Execution:
+                            model: Nova2Model | None = None, period_s: float = SERVO_PERIOD_S) -> Execution:
     """The Execution of a dispatch, judged on the embedded tabletop when `world` is given.
 
     With a world (closing the loop in simulation), the executed joint stream (q_feedback) becomes TCP
-    poses with `model.fk`, resampled at `period_s`, and only the part between the executed ToolDO close
-    and open events is judged with `pipeline.sim.execute`: the object is held exactly while the gripper
-    was closed, and the close pose the arm actually reached is the grasp. Approach and retreat are not
-    judged (as for the kinematic executor, which also starts at the grasp). A dispatch that did not
-    complete is never a success, whatever the world check says (its details are kept).
+    poses with `model.fk`, resampled at `period_s` (the ServoJ period), and only the part between the
+    executed ToolDO close and open events is judged with `pipeline.sim.execute`, with the feedback times
+    as the poses' own timing: the object is held exactly while the gripper was closed, the close pose the
+    arm actually reached is the grasp, and the same contact check as the kinematic executor's runs at every
+    sample (a gripper or the carried object more than `pipeline.sim.MAX_PENETRATION_M` inside another body
+    fails, at the dispatch's time). Approach and retreat are not judged (as for the kinematic executor,
+    which also starts at the grasp). A dispatch that did not complete is never a success, whatever the
+    world check says (its details are kept).
 
     Without a world there is no success check: the verdict says success=False with details
     {"judged": False} and a reason asking for a human annotation; callers should not store it as a
@@ -74,8 +81,8 @@ def execution_from_dispatch(trial, record: DispatchRecord, source: str, world=No
                           f"failed: the gripper never closed (dispatch {record.outcome}: {record.reason})")
         return Execution(verdict=verdict, trajectory_source=source_name, record=rec)
     t_end = min(t_open if t_open is not None else record.t_feedback[-1], float(record.t_feedback[-1]))
-    T_held = _executed_tcp(record, model, t_close, max(t_end, t_close), period_s)
-    verdict, sim_record = execute(world, T_held, T_held[0], grasp.object_name)
+    t_held, T_held = _executed_tcp(record, model, t_close, max(t_end, t_close), period_s)
+    verdict, sim_record = execute(world, T_held, T_held[0], grasp.object_name, t_s=t_held, servo_period_s=period_s)
     dispatch["grasp_offset_m"] = float(np.linalg.norm(T_held[0][:3, 3] - grasp.T_world_grasp[:3, 3]))
     details = {**verdict.details, "dispatch": dispatch, "judged": True}
     success = bool(verdict.success and record.outcome == "completed")

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pipeline.core.config import SERVO_PERIOD_S, TCP_SPEED_MAX_M_S
 from pipeline.core.geometry import matrix_to_rotvec, rotvec_to_matrix
 from pipeline.robot.model import JOINT_NAMES, Q_MAX, Q_MIN, QD_MAX, IKPath, Nova2Model
 
@@ -30,8 +31,8 @@ class PlanConfig:
     approach_height_m: float = 0.10  # pre-grasp sits this far back along the grasp's -z (approach) axis
     retreat_height_m: float = 0.10  # retreat this far back along the last pose's -z axis
     joint_speed_frac: float = 0.5  # of QD_MAX
-    tcp_speed_max_m_s: float = 0.25
-    servo_period_s: float = 0.03
+    tcp_speed_max_m_s: float = TCP_SPEED_MAX_M_S
+    servo_period_s: float = SERVO_PERIOD_S
     table_z_m: float = 0.0
     table_margin_m: float = 0.01
     workspace_min_m: tuple[float, float, float] = (-0.7, -0.7, 0.0)

@@ -6,7 +6,7 @@ The tasks, contact models and thresholds are written down in docs/tasks.md.
 """
 
 from pipeline.core.config import TASKS
-from pipeline.sim._execute import SUCCESS_THRESHOLDS, execute
+from pipeline.sim._execute import MAX_PENETRATION_M, SUCCESS_THRESHOLDS, execute
 from pipeline.sim._render import observe
 from pipeline.sim._rollouts import SimPrivate, generate_rollouts, rendered_depth
 from pipeline.sim._world import WorldSpec, make_world
@@ -16,6 +16,7 @@ __all__ = [
     "WorldSpec",
     "SimPrivate",
     "SUCCESS_THRESHOLDS",
+    "MAX_PENETRATION_M",
     "make_world",
     "observe",
     "generate_rollouts",

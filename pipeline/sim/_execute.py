@@ -1,7 +1,9 @@
 """Kinematic execution of a gripper trajectory in the tabletop world, and each task's success check.
 
-The check reads only the world state the execution leaves (never a constraint program). Every
-threshold is in `SUCCESS_THRESHOLDS` (docs/tasks.md has the same table).
+The motion is sampled at the controller's servo period and its contacts checked at every sample
+(`pipeline.sim._contact`). The check reads only the world state the execution leaves (never a constraint
+program). Every threshold is in `SUCCESS_THRESHOLDS` and `MAX_PENETRATION_M` (docs/tasks.md has the same
+table).
 """
 
 from __future__ import annotations
@@ -10,10 +12,12 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.core.config import SERVO_PERIOD_S
 from pipeline.core.types import Verdict
 from pipeline.sim import _geometry as geo
 from pipeline.sim import _motion as mo
-from pipeline.sim._render import GRIPPER_OPEN, gripper_boxes
+from pipeline.sim._contact import ContactProbe, gripper_points_tcp, sample_motion
+from pipeline.sim._render import GRIPPER_OPEN
 from pipeline.sim._script import releases
 from pipeline.sim._world import WorldSpec, arm_pose
 
@@ -26,6 +30,11 @@ SUCCESS_THRESHOLDS: dict[str, dict[str, float]] = {
     "open-lid": {"min_lid_displacement_m": 0.06, "max_lid_penetration_m": 0.002},
     "pour": {"min_tilt_deg": 70.0, "mouth_within_bowl_radius": 1.0, "min_mouth_above_rim_m": 0.0},
 }
+
+# A gripper (fingers, palm) or a carried object deeper than this inside another object or the table, at
+# any servo sample of the motion, fails the trial (docs/tasks.md); shallower contacts are resting or grazing.
+MAX_PENETRATION_M = 0.005
+REPORT_PENETRATION_M = 0.002  # shallower contacts are not recorded
 
 GRASP_INFLATE = 0.01  # the TCP may be this far outside the object and still hold it
 MAX_GRASP_WIDTH = 0.085  # the gripper's stroke
@@ -63,21 +72,10 @@ def grasp_holds(world: WorldSpec, name: str, T_world_grasp: np.ndarray, T_obj: n
     return True, width, f"holds {name} ({width * 100:.1f} cm across the fingers)"
 
 
-def _points(world: WorldSpec) -> list[np.ndarray]:
-    return [o.local_points() for o in world.objects]
-
-
 def _penetration_into(world: WorldSpec, m: int, T: np.ndarray, pts_world: np.ndarray) -> float:
     """Deepest penetration (m) of world points into object m at pose T (tubes: wall and floor)."""
     loc = geo.apply(geo.inv_pose(T), pts_world)
     return max(float(geo.penetration(p.kind, p.size, loc - np.array(p.offset)).max()) for p in world.objects[m].parts)
-
-
-def _gripper_points(T_ee: np.ndarray, width: float) -> np.ndarray:
-    pts = []
-    for Tb, size in gripper_boxes(T_ee, width)[:3]:
-        pts.append(geo.apply(Tb, geo.part_samples("box", size, spacing=0.008)))
-    return np.concatenate(pts)
 
 
 def _clearance_to_cylinder(pts: np.ndarray, T: np.ndarray, r: float, h: float) -> float:
@@ -91,14 +89,44 @@ def _clearance_to_cylinder(pts: np.ndarray, T: np.ndarray, r: float, h: float) -
     return float(np.where((dr > 0) | (dz > 0), outside, inside).min())
 
 
-def execute(world: WorldSpec, T_world_ee: np.ndarray, T_world_grasp: np.ndarray, grasp_object: str) -> tuple[Verdict, dict[str, Any]]:
-    """Run a gripper trajectory in the world and judge the trial.
+def _note_depth(worst: dict[tuple[str, str], dict[str, float]], key: tuple[str, str], depth: float, t: float,
+                pose: float) -> None:
+    """Keep, per pair of bodies, the deepest penetration, its time (and fractional pose index) and the first
+    time it passed the limit."""
+    if depth <= REPORT_PENETRATION_M:
+        return
+    w = worst.setdefault(key, {"max_depth": depth, "t_s": t, "pose": pose, "first_over_t_s": float("nan")})
+    if depth > w["max_depth"]:
+        w["max_depth"], w["t_s"], w["pose"] = depth, t, pose
+    if depth > MAX_PENETRATION_M and not np.isfinite(w["first_over_t_s"]):
+        w["first_over_t_s"] = t
+
+
+def execute(world: WorldSpec, T_world_ee: np.ndarray, T_world_grasp: np.ndarray, grasp_object: str, *,
+            t_s: np.ndarray | None = None, servo_period_s: float = SERVO_PERIOD_S) -> tuple[Verdict, dict[str, Any]]:
+    """Run a gripper trajectory in the world and judge the trial, with contacts checked along the motion.
+
+    The motion is sampled at the controller's servo period (`servo_period_s`, the Nova 2 ServoJ period):
+    between consecutive poses the TCP position is interpolated linearly and its rotation by slerp
+    (`pipeline.sim._contact.sample_motion`). The time between poses is the trajectory's own timing when it
+    has one (`t_s`: the controller's executed stream passes its feedback times); the poses of a
+    `Trajectory` carry none, so they get a constant rate, the fastest at which no point of the fingers,
+    the palm or the object to be grasped (held as planned) moves faster than the controller's TCP speed
+    limit (`TCP_SPEED_MAX_M_S`), since the robot follows a speed-limited plan, not the video's frame rate;
+    no gripper point then moves much more than 7.5 mm between two samples. The contact models (the stapler arm,
+    the hammer's push) and the contact check run at every sample; `object_poses` keeps the poses' steps.
+
+    A penetration deeper than `MAX_PENETRATION_M` of the fingers and palm, or of the carried object, into
+    another object or the table fails the trial, with the two bodies, the depth and the time in the reason.
+    The grasped object is exempt from the gripper's check once it is held, and so is the pushed stapler arm.
 
     Args:
         world: the scene.
         T_world_ee: (T, 4, 4) gripper TCP poses (x closing, z approach).
         T_world_grasp: (4, 4) the grasp the trajectory was planned with.
         grasp_object: name of the object to grasp.
+        t_s: (T,) strictly increasing times of the poses, seconds; None = the constant rate above.
+        servo_period_s: the sampling period of the motion.
 
     Returns:
         (Verdict(source="kinematic-sim"), execution record with per-step object poses and contacts).
@@ -109,13 +137,15 @@ def execute(world: WorldSpec, T_world_ee: np.ndarray, T_world_grasp: np.ndarray,
         raise ValueError(f"execute: T_world_ee should have shape (T, 4, 4), got {T_world_ee.shape}.")
     if T_world_grasp.shape != (4, 4):
         raise ValueError(f"execute: T_world_grasp should have shape (4, 4), got {T_world_grasp.shape}.")
+    if not servo_period_s > 0:
+        raise ValueError(f"execute: servo_period_s should be > 0, got {servo_period_s}")
     g = world.index(grasp_object)
     task = world.task
     T = len(T_world_ee)
     M = len(world.objects)
     poses = world.initial_poses().copy()
     hist = np.zeros((T, M, 4, 4))
-    pts_local = _points(world)
+    probe = ContactProbe(world)
 
     articulated = task == "press" and grasp_object == "stapler_arm"
     holds, width, why = (False, float("nan"), "the stapler arm is pushed, not held") if articulated else \
@@ -131,55 +161,70 @@ def execute(world: WorldSpec, T_world_ee: np.ndarray, T_world_grasp: np.ndarray,
     if holds and t_close < 0:
         why = f"the trajectory never comes within {REACH_POS_TOL * 100:.0f} cm / {REACH_ROT_TOL_DEG:.0f} deg of the grasp"
 
+    held_tcp = geo.apply(geo.inv_pose(T_world_grasp), probe.points(g, poses[g]))
+    motion = sample_motion(T_world_ee, t_s=t_s, servo_period_s=servo_period_s,
+                           points_tcp=np.concatenate([gripper_points_tcp(GRIPPER_OPEN), held_tcp]))
+    s_close = int(motion.pose_sample[t_close]) if attached else len(motion.t_s)
+    pose_of_sample = np.full(len(motion.t_s), -1)
+    pose_of_sample[motion.pose_sample] = np.arange(T)
+    frac_pose = np.interp(motion.t_s, motion.pose_t_s, np.arange(T, dtype=np.float64))
+
     arm_deg = np.full(T, np.nan)
     theta = np.radians(world.params["arm_open_deg"]) if task == "press" else 0.0
     b_base = world.index("stapler_base") if task == "press" else -1
     a_arm = world.index("stapler_arm") if task == "press" else -1
     hp = mo.head_points(world) if task == "hammer" else None
     blk = world.index("block") if task == "hammer" else -1
+    bt = world.index("bottle") if task == "place-securely" else -1
+    name_g = world.objects[g].name
     contacts: list[dict[str, Any]] = []
-    worst: dict[tuple[str, str], float] = {}
+    worst: dict[tuple[str, str], dict[str, float]] = {}
     min_bottle = np.inf
     T_rel = None
-    for t in range(T):
-        if attached and t >= t_close:
+    for s, ee in enumerate(motion.T_world_ee):
+        ts, fp = float(motion.t_s[s]), float(frac_pose[s])
+        carrying = s >= s_close
+        if carrying:
             if T_rel is None:
-                T_rel = geo.inv_pose(T_world_ee[t_close]) @ poses[g]
+                T_rel = geo.inv_pose(ee) @ poses[g]
             prev_g = poses[g].copy()
-            poses[g] = T_world_ee[t] @ T_rel
+            poses[g] = ee @ T_rel
             if task == "hammer" and grasp_object == "hammer":
                 poses[blk], push = mo.push_block(poses[blk], world.obj("block").parts[0].size,
                                                  geo.apply(prev_g, hp), geo.apply(poses[g], hp))
                 if push > 0:
-                    contacts.append({"t": t, "kind": "push", "a": "hammer", "b": "block", "distance": push})
+                    contacts.append({"t": int(motion.segment[s]), "t_s": ts, "kind": "push", "a": "hammer",
+                                     "b": "block", "distance": push})
         if task == "press":
             # The arm rides on the base; the TCP pushes it down when it is below the arm's top.
-            theta, touching = mo.arm_angle_pushed(world, poses[b_base], theta, T_world_ee[t, :3, 3])
+            theta, _ = mo.arm_angle_pushed(world, poses[b_base], theta, ee[:3, 3])
             poses[a_arm] = arm_pose(poses[b_base], world.params["hinge_base"], theta)
-            arm_deg[t] = np.degrees(theta)
-        # Contacts: the carried object and the gripper against everything else.
-        w = float(width) if attached and t >= t_close else GRIPPER_OPEN
-        gp = _gripper_points(T_world_ee[t], w)
-        carried = geo.apply(poses[g], pts_local[g]) if attached and t >= t_close else None
+        # Contacts: the fingers and palm, and the carried object, against every other body and the table.
+        w = float(width) if carrying else GRIPPER_OPEN
+        gp = probe.gripper_points(ee, w)
+        _note_depth(worst, ("gripper", "table"), probe.into_table(gp), ts, fp)
+        carried = probe.points(g, poses[g]) if carrying else None
+        if carried is not None:
+            _note_depth(worst, (name_g, "table"), probe.into_table(carried), ts, fp)
         for m in range(M):
-            if articulated and m in (a_arm, b_base):
-                continue
-            for who, P in (("gripper", gp), (world.objects[g].name, carried)):
-                if P is None or (who != "gripper" and m == g) or (who == "gripper" and m == g and attached):
-                    continue
-                d = _penetration_into(world, m, poses[m], P)
-                if d > 0.002:
-                    key = (who, world.objects[m].name)
-                    if d > worst.get(key, 0.0):
-                        worst[key] = d
+            if articulated and m == a_arm:
+                continue  # the pushed arm: its contact model is the push
+            if m != g or not attached:
+                _note_depth(worst, ("gripper", world.objects[m].name), probe.gripper_object(ee, w, m, poses[m]), ts, fp)
+            if carried is not None and m != g:
+                _note_depth(worst, (name_g, world.objects[m].name), probe.object_object(g, poses[g], m, poses[m]),
+                            ts, fp)
         if task == "place-securely":
-            bt = world.index("bottle")
             allp = gp if carried is None else np.concatenate([gp, carried])
             min_bottle = min(min_bottle, _clearance_to_cylinder(allp, poses[bt], world.params["bottle_radius"],
                                                                 world.params["bottle_height"]))
-        hist[t] = poses
+        k = pose_of_sample[s]
+        if k >= 0:
+            hist[k] = poses
+            if task == "press":
+                arm_deg[k] = np.degrees(theta)
     for (a, b), d in sorted(worst.items()):
-        contacts.append({"kind": "penetration", "a": a, "b": b, "max_depth": d})
+        contacts.append({"kind": "penetration", "a": a, "b": b, **d})
     released = bool(attached and releases(task))
     if released:
         poses[g] = mo.settle(world, poses, g)
@@ -191,6 +236,9 @@ def execute(world: WorldSpec, T_world_ee: np.ndarray, T_world_grasp: np.ndarray,
                   "t_close": t_close, "attached": bool(attached)},
         "released": released,
         "contacts": contacts,
+        "motion": {"timing": motion.timing, "servo_period_s": motion.servo_period_s,
+                   "pose_period_s": motion.pose_period_s, "samples": len(motion.t_s),
+                   "t_pose_s": motion.pose_t_s.copy()},
     }
     if task == "press":
         record["arm_angle_deg"] = arm_deg
@@ -198,6 +246,28 @@ def execute(world: WorldSpec, T_world_ee: np.ndarray, T_world_grasp: np.ndarray,
         record["min_bottle_clearance"] = float(min_bottle)
     verdict = _judge(world, hist, poses, record)
     return verdict, record
+
+
+def _body(name: str) -> str:
+    return f"the {name}" if name in ("gripper", "table") else name
+
+
+def _penetration_text(c: dict[str, Any]) -> str:
+    """E.g. "the gripper enters red_block by 12 mm at t=1.23 s (pose 17.4)"."""
+    return (f"{_body(c['a'])} enters {_body(c['b'])} by {c['max_depth'] * 1000:.0f} mm at t={c['t_s']:.2f} s"
+            f" (pose {c['pose']:.1f})")
+
+
+def _penetration_checks(record: dict[str, Any]) -> list[tuple[bool, str]]:
+    """One failed check per pair of bodies that went deeper than MAX_PENETRATION_M, else one passed check."""
+    pens = [c for c in record["contacts"] if c["kind"] == "penetration"]
+    over = sorted((c for c in pens if c["max_depth"] > MAX_PENETRATION_M), key=lambda c: c["t_s"])
+    if over:
+        return [(False, _penetration_text(c)) for c in over]
+    deepest = max(pens, key=lambda c: c["max_depth"], default=None)
+    text = (f"nothing enters another body by more than {MAX_PENETRATION_M * 1000:.0f} mm"
+            + (f" (deepest {deepest['max_depth'] * 1000:.1f} mm, {deepest['a']} into {deepest['b']})" if deepest else ""))
+    return [(True, text)]
 
 
 def _judge(world: WorldSpec, hist: np.ndarray, final: np.ndarray, record: dict[str, Any]) -> Verdict:
@@ -208,6 +278,8 @@ def _judge(world: WorldSpec, hist: np.ndarray, final: np.ndarray, record: dict[s
     checks: list[tuple[bool, str]] = []
     if not record["grasp"]["attached"] and not (task == "press" and record["grasp"]["object"] == "stapler_arm"):
         checks.append((False, f"no grasp: {record['grasp']['why']}"))
+    checks += _penetration_checks(record)
+    det["max_penetration_m"] = MAX_PENETRATION_M
     if task == "stack":
         g, r = world.index("green_block"), world.index("red_block")
         cg = geo.apply(final[g], np.array([[0, 0, world.objects[g].height() / 2]]))[0]

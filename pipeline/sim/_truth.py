@@ -27,6 +27,9 @@ def keypoint_tracks(world: WorldSpec, private: SimPrivate, i: int, keypoints: Ke
     Tn = truth.poses.shape[1]
     out = np.zeros((Tn, keypoints.count, 3))
     for k in range(keypoints.count):
+        if keypoints.object_names[k] not in world.object_names:  # a mark painted on the table: it stays put
+            out[:, k] = keypoints.xyz[k]
+            continue
         m = world.index(keypoints.object_names[k])
         T0 = truth.poses[m, 0]
         A0 = truth.deform[m, 0]

@@ -16,7 +16,7 @@ pytestmark = pytest.mark.browser
 
 
 def test_dispatch_from_the_page_to_the_simulated_controller(tmp_path, server, browser_context_factory, artifacts):
-    state = demo_state(store=tmp_path, config=PipelineConfig(n_rollouts=6, n_frames=24, seed=3))
+    state = demo_state(store=tmp_path, config=PipelineConfig(n_rollouts=6, n_frames=24, seed=9))
     app = serve(state, server, url=f"http://127.0.0.1:{server.get_port()}")
     # A busy test process (an app, a viser server, a browser and a controller): looser watchdogs here;
     # tests/robot checks the 100 ms feedback and 0.08 rad deviation defaults.

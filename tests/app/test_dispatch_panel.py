@@ -16,7 +16,7 @@ from pipeline.robot.dispatch import DispatchConfig
 from pipeline.sim import make_world
 from tests.app.synthetic_trial import wait_for
 
-CFG = PipelineConfig(n_rollouts=6, n_frames=24, seed=3)  # seed 0 accepts no rollout at N = 6, T = 24
+CFG = PipelineConfig(n_rollouts=6, n_frames=24, seed=9)  # at N = 6, T = 24 stack seed 9 accepts a rollout whose xi* succeeds
 
 
 @pytest.fixture(scope="module")

@@ -49,6 +49,23 @@ def test_bench_tasks_small_run(tmp_path):
     assert set(bench["variants"]) == set(VARIANTS)
 
 
+def test_bench_tasks_seeds_cli(tmp_path, capsys):
+    """`--seeds` picks the trials' seeds; the JSON keys every figure per task and defect; Table 1's shape."""
+    assert main(["bench", "tasks", "--tasks", "stack", "--seeds", "7", "--n", "4", "--frames", "16",
+                 "--store", str(tmp_path), "--markdown", "--json"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    out = json.loads(lines[-1])
+    assert out["seeds"] == [7] and out["trials"] == 1
+    assert [t["seed"] for t in out["per_trial"]] == [7]
+    assert set(out["defects_per_task"]) == {"stack"}
+    per_task = {k: d for k, d in out["defects_per_task"]["stack"].items() if not k.startswith("_")}
+    assert sum(d["count"] for d in per_task.values()) == 4
+    assert per_task == {k: d for k, d in out["defects"].items() if not k.startswith("_")}  # one task: the same
+    assert "| Variant | Stack | Avg. |" in lines
+    assert any(line.startswith("| + Opt | ") and line.endswith("% |") for line in lines)
+    assert "seeds 7" in lines[0]
+
+
 def test_bench_rescore_json(capsys):
     assert main(["bench", "rescore", "--n", "8", "--frames", "12", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -63,11 +63,11 @@ def model() -> Nova2Model:
 
 @pytest.fixture(scope="module")
 def session_dir(tmp_path_factory):
-    """A stored embedded session, stages run up to execute. The stack task at seed 0 accepts no rollout
-    with N = 6, T = 24; seed 3 accepts rollout 1 and its xi* succeeds on the kinematic tabletop."""
+    """A stored embedded session, stages run up to execute. With N = 6, T = 24 the stack task at seed 9
+    accepts rollout 0 and its xi* succeeds on the kinematic tabletop (seeds 0-11: only 7 and 9 do)."""
     from emboalign_viz.runner import run_headless
 
-    cfg = PipelineConfig(task="stack", seed=3, n_rollouts=6, n_frames=24)
+    cfg = PipelineConfig(task="stack", seed=9, n_rollouts=6, n_frames=24)
     summary = run_headless(cfg, store=tmp_path_factory.mktemp("store"), rerun=False)
     assert summary["accepted"] is not None and summary["success"] is True
     return summary["session"]

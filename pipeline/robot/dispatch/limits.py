@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.core.config import SERVO_PERIOD_S
 from pipeline.robot.model import JOINT_NAMES, Q_MAX, Q_MIN, Nova2Model
 from pipeline.robot.plan import MOVING_LINKS, PlanConfig
 
@@ -20,7 +21,7 @@ class DispatchConfig:
     """Streaming and monitoring limits. `servo_period_s` is the one servo period: it overrides
     `plan.servo_period_s` (see `plan_config`)."""
 
-    servo_period_s: float = 0.03
+    servo_period_s: float = SERVO_PERIOD_S
     max_tracking_error_rad: float = 0.08  # stop when |q_actual - q_sent| exceeds this on any joint
     feedback_timeout_s: float = 0.1  # stop when no feedback packet arrived for this long
     settle_timeout_s: float = 5.0
