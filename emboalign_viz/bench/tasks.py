@@ -9,16 +9,17 @@ from __future__ import annotations
 import sys
 import time
 from collections import Counter, defaultdict
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from emboalign_viz.bench.defects import roc_auc, rollout_rows
 from emboalign_viz.bench.optimize import bench_optimize
 from emboalign_viz.bench.rescore import bench_rescore
+from emboalign_viz.bench.trials import trial_config
 from emboalign_viz.runner import run_headless
 from pipeline.constraints import Sandbox
-from pipeline.core.config import TASKS, PipelineConfig
+from pipeline.core.config import TASKS
 from pipeline.graph.ablation import VARIANTS, run_variants
 
 SHORT = {"stack": "Stack", "press": "Press", "hammer": "Ham.", "place-securely": "Place",
@@ -49,11 +50,7 @@ def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | N
     t0 = time.perf_counter()
     for task in tasks:
         for seed in seeds:
-            cfg = replace(PipelineConfig(task=task, seed=seed), lift_all=True)
-            if n_rollouts is not None:
-                cfg = replace(cfg, n_rollouts=n_rollouts)
-            if n_frames is not None:
-                cfg = replace(cfg, n_frames=n_frames)
+            cfg = trial_config(task, seed, n_rollouts, n_frames)
             captured: dict[str, Any] = {}
 
             def hook(trial, session, captured=captured):

@@ -16,13 +16,14 @@ import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from emboalign_viz.bench.tasks import seeds_text
-from pipeline.core.config import TASKS, PipelineConfig
+from emboalign_viz.bench.trials import trial_config
+from pipeline.core.config import TASKS
 from pipeline.graph import Trial
 from pipeline.sim import rendered_depth
 from pipeline.sim._truth import keypoint_tracks
@@ -152,11 +153,7 @@ def bench_tracking(tasks: tuple[str, ...] = TASKS, seeds: tuple[int, ...] = (100
     t0 = time.perf_counter()
     for task in tasks:
         for seed in seeds:
-            cfg = replace(PipelineConfig(task=task, seed=seed), lift_all=True)
-            if n_rollouts is not None:
-                cfg = replace(cfg, n_rollouts=n_rollouts)
-            if n_frames is not None:
-                cfg = replace(cfg, n_frames=n_frames)
+            cfg = trial_config(task, seed, n_rollouts, n_frames)
             t1 = time.perf_counter()
             with Trial(cfg) as trial:
                 recs = trial.run_all(until="selection")
