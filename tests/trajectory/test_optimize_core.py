@@ -26,6 +26,11 @@ def _run_recording_warnings(args, **kw):
     return traj, trace, [w for w in caught if issubclass(w.category, RuntimeWarning)]
 
 
+# The two set-ups below are written out in full, not made by one factory: the shim reads the state keys
+# and array sizes from the *source* of SciPy's `_minimize_slsqp` (inspect.getsource + ast), so a
+# stand-in must spell its assignments the way SciPy's own source does.
+
+
 def _setup_with_a_new_state_key(n, m, meq, mieq, acc, maxiter):
     """SciPy's SLSQP set-up as a later version might write it: one state key more."""
     state_dict = {"acc": acc, "alpha": 0.0, "f0": 0.0, "gs": 0.0, "h1": 0.0, "h2": 0.0, "h3": 0.0,
