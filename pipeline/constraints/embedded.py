@@ -2,10 +2,15 @@
 (ReKep style: `def stageN_{subgoal|path}_constraintM(end_effector, keypoints)` functions, <= 0 when
 satisfied), with keypoint indices filled in from the proposed keypoints.
 
-Keypoints are chosen by object name and by geometric role (nearest the object's top centre,
-highest, farthest pair, ...), computed from `Keypoints.xyz`, never by fixed index; the numbers in
-the program (offsets, heights, the strike direction) are what a VLM would estimate from the image,
-here read from the world spec.
+What a VLM has is the annotated image (numbered keypoints on the objects) and the instruction, so
+that is all this writer uses: keypoints are chosen by object name and by geometric role (highest,
+lowest, top face, left- and right-most in the image, farthest pair), computed from `Keypoints.xyz`
+and `Keypoints.uv`, never by fixed index; every position in a program is a keypoint read at run
+time (a container's axis is the midpoint of its left- and right-most keypoints, a block's centre
+the mean of its top-face keypoints); the only constants are tolerances, offsets and heights in
+metres, distances between keypoints and angles, as a VLM would estimate them from the image. No
+simulator parameter (object poses, the strike direction, the target, the seat, sizes) is read:
+`tests/constraints/test_embedded_honest.py` checks the constants against the world's private ones.
 """
 
 from __future__ import annotations
@@ -17,19 +22,15 @@ import numpy as np
 from pipeline.constraints.base import VlmAnswer
 from pipeline.core.context import StageContext
 from pipeline.core.types import Keypoints, Observation
-from pipeline.sim import _geometry as geo
 from pipeline.sim._script import releases
-from pipeline.sim._world import WorldSpec, arm_pose
+from pipeline.sim._world import WorldSpec
 
 HELPER = '''def keypoint_distance_change(keypoints, i, j, d0):
     """How far the distance between keypoints i and j has drifted from its initial value d0 (m)."""
     return np.abs(np.linalg.norm(keypoints[i] - keypoints[j]) - d0)
 '''
 
-
-def _v(x) -> str:
-    x = np.atleast_1d(np.asarray(x, dtype=np.float64))
-    return "np.array([" + ", ".join(f"{float(a):.4f}" for a in x) + "])"
+TOP_FACE_M = 0.01  # keypoints within this of an object's highest keypoint are on its top face
 
 
 def _f(x: float) -> str:
@@ -43,26 +44,52 @@ def _mean(ids: list[int]) -> str:
 
 
 class _Picker:
-    def __init__(self, world: WorldSpec, kp: Keypoints):
-        self.world = world
+    """Keypoint roles from the keypoints alone (what the VLM reads off the annotated image)."""
+
+    def __init__(self, task: str, kp: Keypoints):
+        self.task = task
         self.xyz = np.asarray(kp.xyz, dtype=np.float64)
+        self.uv = np.asarray(kp.uv, dtype=np.float64)
         self.names = tuple(kp.object_names)
 
     def on(self, name: str) -> list[int]:
         ids = [i for i, n in enumerate(self.names) if n == name]
         if not ids:
-            raise ValueError(f"recorded_program: no keypoint on {name!r} (task {self.world.task}); "
+            raise ValueError(f"recorded_program: no keypoint on {name!r} (task {self.task}); "
                              f"keypoints are on: {', '.join(sorted(set(self.names))) or 'nothing'}")
         return ids
-
-    def near(self, name: str, point, k: int = 4) -> list[int]:
-        ids = self.on(name)
-        d = np.linalg.norm(self.xyz[ids] - np.asarray(point), axis=1)
-        return [ids[j] for j in np.argsort(d, kind="stable")[:k]]
 
     def highest(self, name: str) -> int:
         ids = self.on(name)
         return ids[int(np.argmax(self.xyz[ids, 2]))]
+
+    def lowest(self, name: str) -> int:
+        ids = self.on(name)
+        return ids[int(np.argmin(self.xyz[ids, 2]))]
+
+    def top(self, name: str, tol: float = TOP_FACE_M) -> list[int]:
+        """The object's keypoints on its top face (within `tol` of its highest one)."""
+        ids = self.on(name)
+        z = self.xyz[ids, 2]
+        return [i for i, zi in zip(ids, z) if zi >= z.max() - tol]
+
+    def sides(self, name: str) -> tuple[int, int]:
+        """The object's left- and right-most keypoints in the image (its silhouette's sides)."""
+        ids = self.on(name)
+        u = self.uv[ids, 0]
+        return ids[int(np.argmin(u))], ids[int(np.argmax(u))]
+
+    def centre_kp(self, ids: list[int]) -> int:
+        """The keypoint of `ids` nearest their mean in xy."""
+        c = self.xyz[ids, :2].mean(axis=0)
+        return ids[int(np.argmin(np.linalg.norm(self.xyz[ids, :2] - c, axis=1)))]
+
+    def nearest(self, ids: list[int], i: int) -> int:
+        """The keypoint of `ids` nearest keypoint i."""
+        return ids[int(np.argmin(np.linalg.norm(self.xyz[ids] - self.xyz[i], axis=1)))]
+
+    def dist(self, i: int, j: int, dims: int = 3) -> float:
+        return float(np.linalg.norm(self.xyz[i, :dims] - self.xyz[j, :dims]))
 
     def pair(self, name: str) -> tuple[int, int, float] | None:
         ids = self.on(name)
@@ -73,12 +100,11 @@ class _Picker:
         a, b = np.unravel_index(np.argmax(D), D.shape)
         return ids[a], ids[b], float(D[a, b])
 
-    def mean(self, ids: list[int]) -> np.ndarray:
-        return self.xyz[ids].mean(axis=0)
-
-    def top_centre(self, name: str) -> np.ndarray:
-        o = self.world.obj(name)
-        return geo.apply(o.pose, np.array([[0.0, 0.0, o.height()]]))[0]
+    def width(self, name: str) -> float:
+        """The object's width in xy: the largest xy distance between two of its keypoints."""
+        ids = self.on(name)
+        P = self.xyz[ids, :2]
+        return float(np.linalg.norm(P[:, None] - P[None], axis=2).max()) if len(ids) > 1 else 0.0
 
 
 def _shape(p: _Picker, name: str, label: str, k: int) -> str:
@@ -92,202 +118,201 @@ def _shape(p: _Picker, name: str, label: str, k: int) -> str:
 '''
 
 
-def _stays(p: _Picker, name: str, label: str, k: int, tol: float) -> str:
-    i = p.highest(name)
+def _stands(p: _Picker, name: str, label: str, k: int) -> str:
+    t, b = p.highest(name), p.lowest(name)
+    dz = float(p.xyz[t, 2] - p.xyz[b, 2])
     return f'''def stage1_path_constraint{k}(end_effector, keypoints):
-    """The {label} stays where it is (its top keypoint {i} moves less than {tol * 100:.1f} cm)."""
-    return np.linalg.norm(keypoints[{i}] - {_v(p.xyz[i])}) - {_f(tol)}
+    """The {label} stands as it is: its top keypoint {t} stays {dz * 100:.1f} cm above its lowest keypoint {b}."""
+    return np.abs(keypoints[{t}][2] - keypoints[{b}][2] - {_f(dz)}) - 0.012
 '''
 
 
-def _stack(w: WorldSpec, p: _Picker) -> tuple[list[str], int]:
-    G = p.near("green_block", p.top_centre("green_block"))
-    R = p.near("red_block", p.top_centre("red_block"))
-    g0, r0 = p.mean(G), p.mean(R)
-    c = (g0 - w.obj("green_block").pose[:3, 3]) - (r0 - w.obj("red_block").pose[:3, 3])
-    h_red = w.obj("red_block").height()
-    off_z = g0[2] + h_red - r0[2]
-    half = 0.9 * 0.5 * (w.obj("red_block").parts[0].size[0] + w.obj("green_block").parts[0].size[0])
+def _on_table(p: _Picker, name: str, label: str, k: int) -> str:
+    i = p.lowest(name)
+    return f'''def stage1_path_constraint{k}(end_effector, keypoints):
+    """The {label} stays on the table: its lowest keypoint {i} is never lifted above 1.5 cm."""
+    return keypoints[{i}][2] - 0.015
+'''
+
+
+def _stack(p: _Picker) -> tuple[list[str], int]:
+    G, R = p.top("green_block"), p.top("red_block")
+    gl = p.lowest("green_block")
+    gl0 = float(p.xyz[gl, 2])  # the green block stands on the table (z = 0): this keypoint's height above its bottom
+    half = 0.9 * 0.5 * 0.5 * (p.width("red_block") + p.width("green_block")) / np.sqrt(2.0)
     fs = [
         f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The green block is centred over the red block (within 1.5 cm)."""
+    """The green block's top is centred over the red block's top (within 2.5 cm)."""
     green = {_mean(G)}
     red = {_mean(R)}
-    return np.linalg.norm(green[:2] - red[:2] - {_v(c[:2])}) - 0.015
+    return np.linalg.norm(green[:2] - red[:2]) - 0.025
 ''',
         f'''def stage1_subgoal_constraint2(end_effector, keypoints):
-    """The green block's bottom rests on the red block's top (within 1 cm)."""
-    green = {_mean(G)}
+    """The green block rests on the red block's top: its low keypoint {gl}, {gl0 * 100:.1f} cm above its bottom, within 1 cm."""
     red = {_mean(R)}
-    return np.abs(green[2] - red[2] - {_f(off_z)}) - 0.01
+    return np.abs(keypoints[{gl}][2] - red[2] - {_f(gl0)}) - 0.01
 ''',
-        _stays(p, "red_block", "red block", 1, 0.02),
+        _on_table(p, "red_block", "red block", 1),
         _shape(p, "green_block", "green block", 2),
         f'''def stage1_path_constraint3(end_effector, keypoints):
     """The green block never sinks into the red block (no interpenetration)."""
     green = {_mean(G)}
     red = {_mean(R)}
-    overlap = {_f(half)} - np.linalg.norm(green[:2] - red[:2] - {_v(c[:2])})
-    below = (red[2] + {_f(h_red - r0[2])}) - (green[2] - {_f(g0[2])}) - 0.008
+    overlap = {_f(half)} - np.linalg.norm(green[:2] - red[:2])
+    below = red[2] - (keypoints[{gl}][2] - {_f(gl0)}) - 0.008
     return np.minimum(overlap, below)
 ''',
     ]
-    return fs, p.near("green_block", p.top_centre("green_block"), 1)[0]
+    return fs, p.centre_kp(G)
 
 
-def _press(w: WorldSpec, p: _Picker) -> tuple[list[str], int]:
-    Tb = w.obj("stapler_base").pose
-    hinge = w.params["hinge_base"]
-    T_arm0 = w.obj("stapler_arm").pose
-    H = geo.apply(Tb, np.array([hinge]))[0]
-    arm = p.on("stapler_arm")
-    along = [float((geo.inv_pose(T_arm0)[:3, :3] @ p.xyz[i] + geo.inv_pose(T_arm0)[:3, 3])[0]) for i in arm]
-    f = arm[int(np.argmax(along))]
-    b = arm[int(np.argmin(along))]
-    closed = geo.apply(arm_pose(Tb, hinge, 0.0) @ geo.inv_pose(T_arm0), p.xyz[f][None])[0]
-    db = float(np.linalg.norm(p.xyz[b] - H))
+def _press(p: _Picker) -> tuple[list[str], int]:
+    arm, base = p.on("stapler_arm"), p.on("stapler_base")
+    f = p.highest("stapler_arm")  # the open arm's front is its highest point
+    b = max(arm, key=lambda i: p.dist(i, f))  # its back, at the hinge
+    bt = p.highest("stapler_base")
+    bb = p.nearest(base, b)
+    d_hinge = p.dist(b, bb)
     fs = [
         f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The stapler arm is pressed down: its front keypoint {f} reaches the closed height (within 6 mm)."""
-    return np.abs(keypoints[{f}][2] - {_f(closed[2])}) - 0.006
+    """The stapler arm is pressed flat: its front keypoint {f} ends about 2 cm (the arm's thickness) above the base's top keypoint {bt} (within 1 cm)."""
+    return np.abs(keypoints[{f}][2] - keypoints[{bt}][2] - 0.02) - 0.01
 ''',
         f'''def stage1_path_constraint1(end_effector, keypoints):
-    """The arm's front never goes through the base (at most 8 mm below the closed height)."""
-    return {_f(closed[2])} - keypoints[{f}][2] - 0.008
+    """The arm's front never goes through the base (never more than 1 cm below the flat arm's height)."""
+    return keypoints[{bt}][2] + 0.02 - keypoints[{f}][2] - 0.01
 ''',
         f'''def stage1_path_constraint2(end_effector, keypoints):
-    """The arm stays on its hinge: keypoint {b} keeps its distance to the hinge at the back."""
-    return np.abs(np.linalg.norm(keypoints[{b}] - {_v(H)}) - {_f(db)}) - 0.012
+    """The arm stays on its hinge: its back keypoint {b} stays {d_hinge * 100:.1f} cm from the base's keypoint {bb}."""
+    return keypoint_distance_change(keypoints, {b}, {bb}, {_f(d_hinge)}) - 0.012
 ''',
-        _stays(p, "stapler_base", "stapler base", 3, 0.012),
+        _on_table(p, "stapler_base", "stapler base", 3),
         _shape(p, "stapler_arm", "stapler arm", 4),
     ]
     return fs, f
 
 
-def _hammer(w: WorldSpec, p: _Picker) -> tuple[list[str], int]:
-    Th = w.obj("hammer").pose
-    head_c = geo.apply(Th, np.array([np.array(w.params["head_local"]) + [0, 0, 0.016]]))[0]
-    Hd = p.near("hammer", head_c, 3)
-    B = p.near("block", p.top_centre("block"))
-    b0, h0 = p.mean(B), p.mean(Hd)
-    d = np.array(w.params["strike_dir"])
-    perp = np.array([-d[1], d[0], 0.0])
-    bt = p.highest("block")
+def _hammer(p: _Picker) -> tuple[list[str], int]:
+    hammer = p.on("hammer")
+    B = p.top("block")
+    face = min(hammer, key=lambda i: p.dist(i, p.centre_kp(B), 2))  # the hammer's face, towards the block
+    near = p.nearest(p.on("block"), face)  # the block's side that faces the hammer
+    end = max(hammer, key=lambda i: p.dist(i, face))  # the handle's end, farthest from the face
+    mid = 0.5 * (p.xyz[face] + p.xyz[end])
+    handle = min(hammer, key=lambda i: float(np.linalg.norm(p.xyz[i] - mid)))  # held halfway along
     fs = [
         f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The block is knocked at least 3 cm along the strike direction."""
+    """The hammer's face (keypoint {face}) ends against the block it knocked: within 5 cm of the block's top centre."""
     block = {_mean(B)}
-    return 0.03 - np.dot(block - {_v(b0)}, {_v(d)})
+    return np.linalg.norm(keypoints[{face}][:2] - block[:2]) - 0.05
 ''',
         f'''def stage1_path_constraint1(end_effector, keypoints):
-    """The block stays on the table (its top keypoint {bt} keeps its height within 1.2 cm)."""
-    return np.abs(keypoints[{bt}][2] - {_f(p.xyz[bt][2])}) - 0.012
-''',
-        f'''def stage1_path_constraint2(end_effector, keypoints):
-    """The block is not pushed sideways to the strike (less than 2 cm)."""
+    """The hammer's face never goes into the block: at most 3 cm past the block's near side (keypoint {near})."""
     block = {_mean(B)}
-    return np.abs(np.dot(block - {_v(b0)}, {_v(perp)})) - 0.02
+    into = block[:2] - keypoints[{near}][:2]
+    return np.dot(keypoints[{face}][:2] - keypoints[{near}][:2], into) / (np.linalg.norm(into) + 1e-9) - 0.03
 ''',
+        _on_table(p, "block", "block", 2),
         _shape(p, "hammer", "hammer", 3),
-        f'''def stage1_subgoal_constraint2(end_effector, keypoints):
-    """The hammer head ends low, at the block's height (within 1.5 cm)."""
-    head = {_mean(Hd)}
-    return np.abs(head[2] - {_f(h0[2] + 0.006)}) - 0.015
-''',
+        _shape(p, "block", "block", 4),
     ]
-    handle = geo.apply(Th, np.array([[0.0, 0.0, 0.022]]))[0]
-    return fs, p.near("hammer", handle, 1)[0]
+    return fs, handle
 
 
-def _place(w: WorldSpec, p: _Picker) -> tuple[list[str], int]:
-    B = p.near("block", p.top_centre("block"))
-    b0 = p.mean(B)
-    c = b0 - w.obj("block").pose[:3, 3]
-    target = np.array(w.params["target_xy"]) + c[:2]
-    axis = w.obj("bottle").pose[:2, 3] + c[:2]
-    r_clear = w.params["bottle_radius"] + 0.5 * np.sqrt(2) * w.obj("block").parts[0].size[0] + 0.015
+def _place(p: _Picker) -> tuple[list[str], int]:
+    B, T = p.top("block"), p.on("target")
+    bl = p.lowest("block")
+    dz = float(p.xyz[bl, 2])  # the block stands on the table (z = 0): this keypoint's height above its bottom
+    s1, s2 = p.sides("bottle")
+    bt = p.highest("bottle")
+    r_bottle = 0.5 * p.dist(s1, s2, 2)
+    r_clear = r_bottle + 0.5 * p.width("block") + 0.015
     fs = [
         f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The block is on the red target (within 2 cm)."""
+    """The block is on the red target (its top's centre within 2 cm of the target's centre)."""
     block = {_mean(B)}
-    return np.linalg.norm(block[:2] - {_v(target)}) - 0.02
+    target = {_mean(T)}
+    return np.linalg.norm(block[:2] - target[:2]) - 0.02
 ''',
         f'''def stage1_subgoal_constraint2(end_effector, keypoints):
-    """The block rests on the table at the end (back at its initial height within 1 cm)."""
-    block = {_mean(B)}
-    return np.abs(block[2] - {_f(b0[2])}) - 0.01
+    """The block rests on the table at the end: its lowest keypoint {bl} back at {dz * 100:.1f} cm above the table (within 1 cm)."""
+    return np.abs(keypoints[{bl}][2] - {_f(dz)}) - 0.01
 ''',
-        _stays(p, "bottle", "water bottle", 1, 0.015),
+        _on_table(p, "bottle", "water bottle", 1),
         f'''def stage1_path_constraint2(end_effector, keypoints):
     """The block keeps clear of the water bottle: at least {r_clear * 100:.1f} cm from its axis unless above its top."""
     block = {_mean(B)}
-    near = {_f(r_clear)} - np.linalg.norm(block[:2] - {_v(axis)})
-    below = {_f(w.params["bottle_height"] + 0.01)} - (block[2] - {_f(b0[2])})
+    axis = (keypoints[{s1}] + keypoints[{s2}]) / 2.0
+    near = {_f(r_clear)} - np.linalg.norm(block[:2] - axis[:2])
+    below = keypoints[{bt}][2] + 0.01 - keypoints[{bl}][2]
     return np.minimum(near, below)
 ''',
         _shape(p, "block", "block", 3),
+        _stands(p, "bottle", "water bottle", 4),
     ]
-    return fs, p.near("block", p.top_centre("block"), 1)[0]
+    return fs, p.centre_kp(B)
 
 
-def _open_lid(w: WorldSpec, p: _Picker) -> tuple[list[str], int]:
-    seat = np.array(w.params["seat"])
-    L = p.near("lid", p.top_centre("lid"))
-    l0 = p.mean(L)
-    c = l0 - seat
-    axis = seat[:2] + c[:2]
-    r = w.params["container_radius"]
+def _open_lid(p: _Picker) -> tuple[list[str], int]:
+    L = p.top("lid")
+    ll = p.lowest("lid")
+    c1, c2 = p.sides("container")
+    cb, ct = p.lowest("container"), p.highest("container")
+    r = 0.5 * p.dist(c1, c2, 2)
+    rest = float(p.xyz[ll, 2] - p.xyz[ct, 2])  # the lid's bottom above the container's top keypoint
     fs = [
         f'''def stage1_subgoal_constraint1(end_effector, keypoints):
     """The lid is put down next to the container: 7 to 19 cm from its axis."""
     lid = {_mean(L)}
-    d = np.linalg.norm(lid[:2] - {_v(axis)})
+    axis = (keypoints[{c1}] + keypoints[{c2}]) / 2.0
+    d = np.linalg.norm(lid[:2] - axis[:2])
     return np.maximum(0.07 - d, d - 0.19)
 ''',
         f'''def stage1_subgoal_constraint2(end_effector, keypoints):
-    """The lid lies on the table at the end (its bottom within 1.2 cm of the table)."""
-    lid = {_mean(L)}
-    return np.abs(lid[2] - {_f(c[2])}) - 0.012
+    """The lid lies on the table at the end (its lowest keypoint {ll} within 1.2 cm of the container's lowest {cb})."""
+    return np.abs(keypoints[{ll}][2] - keypoints[{cb}][2]) - 0.012
 ''',
-        _stays(p, "container", "container", 1, 0.015),
+        _on_table(p, "container", "container", 1),
         f'''def stage1_path_constraint2(end_effector, keypoints):
-    """The lid never goes down into the container (no interpenetration)."""
+    """The lid never goes down into the container: its bottom never 1 cm below where it rests, {rest * 100:.1f} cm above keypoint {ct}."""
     lid = {_mean(L)}
-    inside = {_f(r + 0.005)} - np.linalg.norm(lid[:2] - {_v(axis)})
-    below = {_f(seat[2] - 0.008)} - (lid[2] - {_f(c[2])})
+    axis = (keypoints[{c1}] + keypoints[{c2}]) / 2.0
+    inside = {_f(r + 0.005)} - np.linalg.norm(lid[:2] - axis[:2])
+    below = keypoints[{ct}][2] + {_f(rest)} - keypoints[{ll}][2] - 0.01
     return np.minimum(inside, below)
 ''',
         _shape(p, "lid", "lid", 3),
+        _stands(p, "container", "container", 4),
     ]
-    return fs, p.near("lid", p.top_centre("lid"), 1)[0]
+    return fs, p.highest("lid")
 
 
-def _pour(w: WorldSpec, p: _Picker) -> tuple[list[str], int]:
+def _pour(p: _Picker) -> tuple[list[str], int]:
     cup = p.on("cup")
     t = p.highest("cup")
-    close = [i for i in cup if i != t and np.linalg.norm(p.xyz[i, :2] - p.xyz[t, :2]) < 0.02]
+    close = [i for i in cup if i != t and p.dist(i, t, 2) < 0.02]
     b = min(close or [i for i in cup if i != t] or [t], key=lambda i: p.xyz[i, 2])
-    v0 = p.xyz[t] - p.xyz[b]
-    bowl = w.obj("bowl").pose[:3, 3]
-    rb, hb = w.params["bowl_radius"], w.params["bowl_height"]
+    s1, s2 = p.sides("bowl")
+    bt = p.highest("bowl")
+    r_in = 0.5 * p.dist(s1, s2, 2) - 0.015
     fs = [
         f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The cup is tipped over: its side (keypoints {b} to {t}) turned at least 60 degrees."""
+    """The cup is tipped over: its side (keypoints {b} to {t}) turned at least 60 degrees from upright."""
     v = keypoints[{t}] - keypoints[{b}]
-    v0 = {_v(v0)}
-    return np.dot(v, v0) / (np.linalg.norm(v) * np.linalg.norm(v0) + 1e-9) - 0.5
+    return v[2] / (np.linalg.norm(v) + 1e-9) - np.cos(np.radians(60.0))
 ''',
         f'''def stage1_subgoal_constraint2(end_effector, keypoints):
     """The cup's rim (keypoint {t}) is over the bowl, inside its rim."""
-    return np.linalg.norm(keypoints[{t}][:2] - {_v(bowl[:2])}) - {_f(rb - 0.01)}
+    bowl = (keypoints[{s1}] + keypoints[{s2}]) / 2.0
+    return np.linalg.norm(keypoints[{t}][:2] - bowl[:2]) - {_f(r_in)}
 ''',
         f'''def stage1_subgoal_constraint3(end_effector, keypoints):
-    """The cup's rim stays above the bowl's rim (the cup does not dip into the bowl)."""
-    return {_f(hb + 0.005)} - keypoints[{t}][2]
+    """The cup's rim stays above the bowl's rim (keypoint {bt}): the cup does not dip into the bowl."""
+    return keypoints[{bt}][2] + 0.005 - keypoints[{t}][2]
 ''',
-        _stays(p, "bowl", "bowl", 1, 0.015),
+        _on_table(p, "bowl", "bowl", 1),
         _shape(p, "cup", "cup", 2),
+        _stands(p, "bowl", "bowl", 3),
     ]
     return fs, t
 
@@ -299,6 +324,9 @@ _TASKS = {"stack": _stack, "press": _press, "hammer": _hammer, "place-securely":
 def recorded_program(world: WorldSpec, keypoints: Keypoints) -> tuple[str, dict[str, Any]]:
     """The embedded VLM's constraint program for `world`'s task over `keypoints`.
 
+    Only the task and the instruction are read from `world`; everything else comes from the
+    keypoints (what the VLM sees).
+
     Returns:
         (program source: `def stage1_{subgoal|path}_constraintN(end_effector, keypoints)` functions
         and one helper, metadata: grasp_keypoint, grasp_keypoints, release_keypoints, num_stages,
@@ -306,8 +334,8 @@ def recorded_program(world: WorldSpec, keypoints: Keypoints) -> tuple[str, dict[
     """
     if keypoints.count == 0:
         raise ValueError("recorded_program: no keypoints; propose keypoints on the observation first")
-    p = _Picker(world, keypoints)
-    funcs, grasp = _TASKS[world.task](world, p)
+    task = world.task
+    funcs, grasp = _TASKS[task](_Picker(task, keypoints))
     funcs = [f for f in funcs if f]
     header = (f"# Task: {world.instruction}.\n"
               "# One stage spanning the whole motion: sub-goal constraints hold at the end, path\n"
@@ -316,7 +344,7 @@ def recorded_program(world: WorldSpec, keypoints: Keypoints) -> tuple[str, dict[
     meta = {
         "grasp_keypoint": int(grasp),
         "grasp_keypoints": [int(grasp)],
-        "release_keypoints": [int(grasp) if releases(world.task) else -1],
+        "release_keypoints": [int(grasp) if releases(task) else -1],
         "num_stages": 1,
         "init_keypoint_positions": np.asarray(keypoints.xyz, dtype=np.float64).tolist(),
     }
@@ -326,8 +354,8 @@ def recorded_program(world: WorldSpec, keypoints: Keypoints) -> tuple[str, dict[
 class RecordedProgramWriter:
     """The embedded `ConstraintWriter`: the recorded program of the tabletop world's task.
 
-    It reads the task and the numbers a VLM would estimate from the image from the world spec; the
-    observation is not looked at.
+    It reads only the task and the instruction from the world spec (what a VLM is told) and
+    writes the program over the keypoints (what a VLM sees marked on the image).
     """
 
     name = "embedded:recorded-program"

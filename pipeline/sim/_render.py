@@ -25,6 +25,7 @@ ensure_native_libraries()
 import open3d as o3d  # noqa: E402
 import open3d.core as o3c  # noqa: E402
 
+TARGET_NAME = "target"  # instance name of the painted target mark (place-securely)
 GRIPPER_ID = -1  # instance id of gripper pixels in the internal mask (0 in anything public)
 
 LIGHT_DIR = np.array([0.25, 0.45, 1.0]) / np.linalg.norm([0.25, 0.45, 1.0])  # towards the light
@@ -360,9 +361,26 @@ def render(world: WorldSpec, poses: np.ndarray, **kwargs) -> tuple[np.ndarray, n
 def observe(world: WorldSpec) -> Observation:
     """The initial RGB-D observation of `world`: frame 0 with depth, instance masks and names."""
     rgb, depth, mask = render(world, world.initial_poses())
+    masks = np.where(mask > 0, mask, 0).astype(np.int32)
+    names = {o.instance_id: o.name for o in world.objects}
+    if "target_xy" in world.params:
+        # The painted target mark is not an object but a place the instruction names: it gets the
+        # next instance id and its own mask (its visible table pixels), so keypoints land on it.
+        iid = len(world.objects) + 1
+        masks[target_mask(world) & (masks == 0)] = iid
+        names[iid] = TARGET_NAME
     return Observation(
         rgb=rgb, depth=depth, camera=world.camera, instruction=world.instruction,
-        instance_masks=np.where(mask > 0, mask, 0).astype(np.int32),
-        instance_names={o.instance_id: o.name for o in world.objects},
+        instance_masks=masks, instance_names=names,
         backend="embedded:sim-tabletop", task=world.task,
     )
+
+
+def target_mask(world: WorldSpec) -> np.ndarray:
+    """(H, W) bool: the pixels whose ray meets the table inside the painted target mark (ring outer edge)."""
+    r = renderer_for(world)
+    tx, ty = world.params["target_xy"]
+    R = world.params.get("target_radius", 0.03) + 0.0035
+    p = r.origin + np.where(np.isfinite(r.table_t), r.table_t, 0.0)[:, None] * r.dirs
+    inside = np.isfinite(r.table_t) & (np.hypot(p[:, 0] - tx, p[:, 1] - ty) <= R)
+    return inside.reshape(r.H, r.W)

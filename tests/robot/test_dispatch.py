@@ -64,8 +64,7 @@ def model() -> Nova2Model:
 @pytest.fixture(scope="module")
 def session_dir(tmp_path_factory):
     """A stored embedded session, stages run up to execute. With N = 6, T = 24 the stack task at seed 9
-    accepts rollout 1 and its xi* succeeds on the kinematic tabletop, contacts checked along the motion
-    (seed 3, used before, accepts rollout 1 too, but its xi* carries the green block 6 mm into the red one)."""
+    accepts rollout 0 and its xi* succeeds on the kinematic tabletop (seeds 0-11: only 7 and 9 do)."""
     from emboalign_viz.runner import run_headless
 
     cfg = PipelineConfig(task="stack", seed=9, n_rollouts=6, n_frames=24)

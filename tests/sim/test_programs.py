@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import re
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from pipeline.constraints.embedded import recorded_program
+from pipeline.keypoints import propose_keypoints
 from pipeline.sim import TASKS, make_world, observe
 from pipeline.sim._rollouts import simulate_truth
 
@@ -30,12 +34,14 @@ def test_program_shape_and_metadata(task):
     assert all(np.isfinite(fn(ee, kp.xyz)) for fn in fns.values())
 
 
+@pytest.mark.parametrize("seed,proposer", [(1, "simple"), (4, "simple"), (2, "proposal")])
 @pytest.mark.parametrize("task", TASKS)
-def test_clean_satisfies_and_defects_violate(task):
-    w = make_world(task, 1)
-    kp = simple_keypoints(observe(w))
+def test_clean_satisfies_and_defects_violate(task, seed, proposer):
+    w = make_world(task, seed)
+    obs = observe(w)
+    kp = simple_keypoints(obs) if proposer == "simple" else propose_keypoints(obs)
     src, meta = recorded_program(w, kp)
-    priv = simulate_truth(w, 16, 20, seed=1)
+    priv = simulate_truth(w, 16, 20, seed=seed)
     for i, label in enumerate(priv.labels):
         vals = program_values(w, priv, i, kp, src, meta)
         violated = {k: v for k, v in vals.items() if v > 0}
@@ -55,3 +61,23 @@ def test_keypoints_are_chosen_by_role_not_index():
     _, m1 = recorded_program(w, kp)
     _, m2 = recorded_program(w, shuffled)
     assert order[m2["grasp_keypoint"]] == m1["grasp_keypoint"]
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_the_program_reads_only_the_task_and_the_keypoints(task):
+    """What a VLM has: the instruction and the keypoints. Without the world's objects and
+    parameters the program is the same, character for character."""
+    w = make_world(task, 3)
+    kp = propose_keypoints(observe(w))
+    blind = replace(w, objects=(), params={}, seed=-1)
+    assert recorded_program(blind, kp) == recorded_program(w, kp)
+
+
+def test_place_securely_aims_at_the_targets_own_keypoints():
+    w = make_world("place-securely", 0)
+    kp = propose_keypoints(observe(w))
+    src, _ = recorded_program(w, kp)
+    target = {i for i, n in enumerate(kp.object_names) if n == "target"}
+    goal = src[src.index("def stage1_subgoal_constraint1"):src.index("def stage1_subgoal_constraint2")]
+    used = {int(i) for i in re.findall(r"keypoints\[(\d+)\]", goal)}
+    assert target and target <= used and used - target

@@ -36,7 +36,8 @@ def test_observation_masks_names_and_grasp_object(task):
     assert obs.rgb.shape == (240, 320, 3) and obs.rgb.dtype == np.uint8
     assert obs.depth.dtype == np.float32 and obs.instance_masks.dtype == np.int32
     ids = set(np.unique(obs.instance_masks)) - {0}
-    assert ids == set(obs.instance_names) == set(range(1, len(w.objects) + 1))
+    marks = 1 if "target_xy" in w.params else 0  # place-securely's painted target has its own instance
+    assert ids == set(obs.instance_names) == set(range(1, len(w.objects) + 1 + marks))
     assert w.grasp_object in obs.instance_names.values()
     for iid in ids:  # every object is clearly visible
         assert (obs.instance_masks == iid).sum() > 150
