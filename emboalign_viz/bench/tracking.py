@@ -16,7 +16,7 @@ import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -24,7 +24,9 @@ import numpy as np
 from emboalign_viz.bench.tasks import seeds_text
 from emboalign_viz.bench.trials import trial_config
 from pipeline.core.config import TASKS
+from pipeline.constraints import spatial_cost
 from pipeline.graph import Trial
+from pipeline.selection import rollout_costs
 from pipeline.sim import rendered_depth
 from pipeline.sim._truth import keypoint_tracks
 
@@ -49,6 +51,8 @@ class RolloutErrors:
     visible_fraction: float  # truth-visible (frame, keypoint) pairs over all of them
     cost: float | None  # the spatial cost of Eq. 4 (None: not lifted)
     rejected: bool  # cost > eps: a constraint rejects this rollout
+    truth_cost: float | None = None  # the same program's cost on the world's true 3D keypoint tracks
+    truth_rejected: bool = False  # truth_cost > eps: the program itself rejects the rollout, whatever the tracking
 
 
 def project(K: np.ndarray, T_world_cam: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -103,10 +107,23 @@ def rollout_errors(trial: Trial, i: int, task: str, seed: int) -> RolloutErrors:
     moving = np.broadcast_to(travel > MOVING_PX, vis.shape)[vis]
     cost = trial.outputs["selection"].cost(i)
     total = None if cost is None else float(cost.total)
+    truth_total = truth_cost(trial, i, true_xyz)
+    eps = trial.config.eps
     return RolloutErrors(task=task, seed=seed, rollout=i, label=truth.label, err2d_px=err2d,
                          err3d_m=e3, moving=moving, visible_fraction=float(vis.mean()) if vis.size else 0.0,
-                         cost=total,
-                         rejected=total is not None and total > trial.config.eps)
+                         cost=total, rejected=total is not None and total > eps,
+                         truth_cost=truth_total, truth_rejected=truth_total > eps)
+
+
+def truth_cost(trial: Trial, i: int, true_xyz: np.ndarray) -> float:
+    """Eq. 4 of the trial's program on rollout i's TRUE keypoint tracks (T, K, 3): what selection would
+    say with perfect tracking and lifting. A clean rollout rejected here is the program's fault, a
+    defect accepted here is one the program cannot see."""
+    lifted = trial.outputs["depth"].get(i)
+    oracle = replace(lifted, xyz=true_xyz, valid=np.ones(true_xyz.shape[:2], bool), fill=None)
+    cost = rollout_costs(trial.sandbox, trial.program, [oracle], trial.outputs["keypoints"].instance_ids,
+                         trial.scope_mask(), spatial_cost)[0]
+    return float(cost.total)
 
 
 def _stats(values: np.ndarray, scale: float) -> tuple[float | None, float | None]:
@@ -133,10 +150,12 @@ def summarize(rows: list[RolloutErrors]) -> dict[str, Any]:
     e3 = np.concatenate([r.err3d_m for r in rows]) if rows else np.zeros(0)
     mv = np.concatenate([r.moving for r in rows]) if rows else np.zeros(0, bool)
     rejected = sum(r.rejected for r in rows)
+    truth_rejected = sum(r.truth_rejected for r in rows)
     return {"rollouts": len(rows), **_errors(e2, e3), "moving": _errors(e2[mv], e3[mv]),
             "visible_fraction": None if not rows else round(float(np.mean([r.visible_fraction for r in rows])), 4),
             "rejected_by_constraint": rejected,
-            "rejected_fraction": None if not rows else round(rejected / len(rows), 4)}
+            "rejected_fraction": None if not rows else round(rejected / len(rows), 4),
+            "rejected_on_true_tracks": truth_rejected}
 
 
 def bench_tracking(tasks: tuple[str, ...] = TASKS, seeds: tuple[int, ...] = (100,),
@@ -183,7 +202,7 @@ def bench_tracking(tasks: tuple[str, ...] = TASKS, seeds: tuple[int, ...] = (100
         "per_label": {lab: summarize(rs) for lab, rs in sorted(by_label.items())},
         "clean": {**clean, "targets": TARGETS, "meets_target": meets},
         "per_rollout": [{"task": r.task, "seed": r.seed, "rollout": r.rollout, "label": r.label, "cost": r.cost,
-                         "rejected": r.rejected, **summarize([r])} for r in rows],
+                         "rejected": r.rejected, "truth_cost": r.truth_cost, **summarize([r])} for r in rows],
         "wall_s": round(time.perf_counter() - t0, 2),
     }
 
@@ -195,9 +214,10 @@ def _cell(x: float | None, fmt: str = ".2f") -> str:
 def format_bench_tracking(result: dict[str, Any]) -> str:
     """The per task x label table of `bench_tracking`, then the clean totals against the targets."""
     head = (f"{'task':<16}{'label':<18}{'n':>4}{'2D med':>8}{'2D p95':>8}{'3D med':>8}{'3D p95':>8}"
-            f"{'| mv 2D':>9}{'mv p95':>8}{'mv 3D':>8}{'mv p95':>8}{'vis':>6}{'rej.':>7}")
+            f"{'| mv 2D':>9}{'mv p95':>8}{'mv 3D':>8}{'mv p95':>8}{'vis':>6}{'rej.':>7}{'truth':>7}")
     title = (f"Tracking against the world's truth (seeds {seeds_text(result['seeds'])}; 2D px, 3D mm, over "
-             f"truth-visible frames; mv: moving keypoints only)")
+             f"truth-visible frames; mv: moving keypoints only; rej.: rejected by a constraint; truth: rejected by the same "
+             f"program on the true 3D tracks)")
     lines = [title, head, "-" * len(head)]
 
     def row(task: str, label: str, d: dict[str, Any]) -> str:
@@ -207,7 +227,8 @@ def format_bench_tracking(result: dict[str, Any]) -> str:
                 f"{_cell(d['err3d_p95_mm'], '.1f'):>8}{'| ':>3}{_cell(m['err2d_median_px']):>6}"
                 f"{_cell(m['err2d_p95_px']):>8}{_cell(m['err3d_median_mm'], '.1f'):>8}"
                 f"{_cell(m['err3d_p95_mm'], '.1f'):>8}{_cell(d['visible_fraction']):>6}"
-                f"{d['rejected_by_constraint']:>4}/{d['rollouts']:<2}")
+                f"{d['rejected_by_constraint']:>4}/{d['rollouts']:<2}"
+                f"{d['rejected_on_true_tracks']:>4}/{d['rollouts']:<2}")
 
     for task, labels in result["per_task"].items():
         for label, d in labels.items():

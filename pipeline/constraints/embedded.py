@@ -107,92 +107,88 @@ class _Picker:
         return float(np.linalg.norm(P[:, None] - P[None], axis=2).max()) if len(ids) > 1 else 0.0
 
 
-def _shape(p: _Picker, name: str, label: str, k: int) -> str:
+SETTLED = 0.85  # the last 15% of a rollout is its end state: the second stage, where the goal must hold
+
+
+def _fn(stage: int, kind: str, k: int, doc: str, body: str) -> str:
+    """One ReKep-style constraint function `stage{stage}_{kind}_constraint{k}`."""
+    return f'def stage{stage}_{kind}_constraint{k}(end_effector, keypoints):\n    """{doc}"""\n{body}'
+
+
+def _shape(p: _Picker, name: str, label: str) -> tuple[str, str] | None:
     pr = p.pair(name)
     if pr is None:
-        return ""
+        return None
     a, b, d0 = pr
-    return f'''def stage1_path_constraint{k}(end_effector, keypoints):
-    """The {label} keeps its shape: keypoints {a} and {b} stay {d0 * 100:.1f} cm apart."""
-    return keypoint_distance_change(keypoints, {a}, {b}, {_f(d0)}) - 0.012
-'''
+    return (f"The {label} keeps its shape: keypoints {a} and {b} stay {d0 * 100:.1f} cm apart.",
+            f"    return keypoint_distance_change(keypoints, {a}, {b}, {_f(d0)}) - 0.012\n")
 
 
-def _stands(p: _Picker, name: str, label: str, k: int) -> str:
+def _stands(p: _Picker, name: str, label: str) -> tuple[str, str]:
     t, b = p.highest(name), p.lowest(name)
     dz = float(p.xyz[t, 2] - p.xyz[b, 2])
-    return f'''def stage1_path_constraint{k}(end_effector, keypoints):
-    """The {label} stands as it is: its top keypoint {t} stays {dz * 100:.1f} cm above its lowest keypoint {b}."""
-    return np.abs(keypoints[{t}][2] - keypoints[{b}][2] - {_f(dz)}) - 0.012
-'''
+    return (f"The {label} stands as it is: its top keypoint {t} stays {dz * 100:.1f} cm above its lowest keypoint {b}.",
+            f"    return np.abs(keypoints[{t}][2] - keypoints[{b}][2] - {_f(dz)}) - 0.012\n")
 
 
-def _on_table(p: _Picker, name: str, label: str, k: int) -> str:
+def _on_table(p: _Picker, name: str, label: str) -> tuple[str, str]:
     i = p.lowest(name)
-    return f'''def stage1_path_constraint{k}(end_effector, keypoints):
-    """The {label} stays on the table: its lowest keypoint {i} is never lifted above 1.5 cm."""
-    return keypoints[{i}][2] - 0.015
-'''
+    return (f"The {label} stays on the table: its lowest keypoint {i} is never lifted above 1.5 cm.",
+            f"    return keypoints[{i}][2] - 0.015\n")
 
 
-def _stack(p: _Picker) -> tuple[list[str], int]:
+Spec = tuple[str, str] | None  # (docstring, body) of one constraint; None: not written (too few keypoints)
+
+
+def _stack(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     G, R = p.top("green_block"), p.top("red_block")
     gl = p.lowest("green_block")
     gl0 = float(p.xyz[gl, 2])  # the green block stands on the table (z = 0): this keypoint's height above its bottom
     half = 0.9 * 0.5 * 0.5 * (p.width("red_block") + p.width("green_block")) / np.sqrt(2.0)
-    fs = [
-        f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The green block's top is centred over the red block's top (within 2.5 cm)."""
-    green = {_mean(G)}
-    red = {_mean(R)}
-    return np.linalg.norm(green[:2] - red[:2]) - 0.025
-''',
-        f'''def stage1_subgoal_constraint2(end_effector, keypoints):
-    """The green block rests on the red block's top: its low keypoint {gl}, {gl0 * 100:.1f} cm above its bottom, within 1 cm."""
-    red = {_mean(R)}
-    return np.abs(keypoints[{gl}][2] - red[2] - {_f(gl0)}) - 0.01
-''',
-        _on_table(p, "red_block", "red block", 1),
-        _shape(p, "green_block", "green block", 2),
-        f'''def stage1_path_constraint3(end_effector, keypoints):
-    """The green block never sinks into the red block (no interpenetration)."""
-    green = {_mean(G)}
-    red = {_mean(R)}
-    overlap = {_f(half)} - np.linalg.norm(green[:2] - red[:2])
-    below = red[2] - (keypoints[{gl}][2] - {_f(gl0)}) - 0.008
-    return np.minimum(overlap, below)
-''',
+    both = [
+        _on_table(p, "red_block", "red block"),
+        _shape(p, "green_block", "green block"),
+        ("The green block never sinks into the red block (no interpenetration).",
+         f"    green = {_mean(G)}\n    red = {_mean(R)}\n"
+         f"    overlap = {_f(half)} - np.linalg.norm(green[:2] - red[:2])\n"
+         f"    below = red[2] - (keypoints[{gl}][2] - {_f(gl0)}) - 0.008\n"
+         "    return np.minimum(overlap, below)\n"),
     ]
-    return fs, p.centre_kp(G)
+    goal = [
+        ("At rest, the green block's top is centred over the red block's top (within 1 cm).",
+         f"    green = {_mean(G)}\n    red = {_mean(R)}\n    return np.linalg.norm(green[:2] - red[:2]) - 0.01\n"),
+        (f"At rest, the green block sits on the red block's top: its low keypoint {gl}, {gl0 * 100:.1f} cm above its "
+         "bottom, within 5 mm.",
+         f"    red = {_mean(R)}\n    return np.abs(keypoints[{gl}][2] - red[2] - {_f(gl0)}) - 0.005\n"),
+    ]
+    return both, [], goal, p.centre_kp(G)
 
 
-def _press(p: _Picker) -> tuple[list[str], int]:
+def _press(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     arm, base = p.on("stapler_arm"), p.on("stapler_base")
     f = p.highest("stapler_arm")  # the open arm's front is its highest point
     b = max(arm, key=lambda i: p.dist(i, f))  # its back, at the hinge
     bt = p.highest("stapler_base")
     bb = p.nearest(base, b)
     d_hinge = p.dist(b, bb)
-    fs = [
-        f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The stapler arm is pressed flat: its front keypoint {f} ends about 2 cm (the arm's thickness) above the base's top keypoint {bt} (within 1 cm)."""
-    return np.abs(keypoints[{f}][2] - keypoints[{bt}][2] - 0.02) - 0.01
-''',
-        f'''def stage1_path_constraint1(end_effector, keypoints):
-    """The arm's front never goes through the base (never more than 1 cm below the flat arm's height)."""
-    return keypoints[{bt}][2] + 0.02 - keypoints[{f}][2] - 0.01
-''',
-        f'''def stage1_path_constraint2(end_effector, keypoints):
-    """The arm stays on its hinge: its back keypoint {b} stays {d_hinge * 100:.1f} cm from the base's keypoint {bb}."""
-    return keypoint_distance_change(keypoints, {b}, {bb}, {_f(d_hinge)}) - 0.012
-''',
-        _on_table(p, "stapler_base", "stapler base", 3),
-        _shape(p, "stapler_arm", "stapler arm", 4),
+    both = [
+        ("The arm's front never goes through the base (never more than 1 cm below the flat arm's height).",
+         f"    return keypoints[{bt}][2] + 0.02 - keypoints[{f}][2] - 0.01\n"),
+        (f"The arm stays on its hinge: its back keypoint {b} stays {d_hinge * 100:.1f} cm from the base's keypoint {bb}.",
+         f"    return keypoint_distance_change(keypoints, {b}, {bb}, {_f(d_hinge)}) - 0.012\n"),
+        _on_table(p, "stapler_base", "stapler base"),
+        _shape(p, "stapler_arm", "stapler arm"),
     ]
-    return fs, f
+    goal = [
+        (f"At rest, the stapler arm is pressed flat: the line from its back keypoint {b} to its front keypoint {f} "
+         "within 7 degrees of level (radians).",
+         f"    v = keypoints[{f}] - keypoints[{b}]\n"
+         "    return np.abs(np.arcsin(np.clip(v[2] / (np.linalg.norm(v) + 1e-9), -1.0, 1.0))) - np.radians(7.0)\n"),
+    ]
+    return both, [], goal, f
 
 
-def _hammer(p: _Picker) -> tuple[list[str], int]:
+def _hammer(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     hammer = p.on("hammer")
     B = p.top("block")
     face = min(hammer, key=lambda i: p.dist(i, p.centre_kp(B), 2))  # the hammer's face, towards the block
@@ -200,26 +196,23 @@ def _hammer(p: _Picker) -> tuple[list[str], int]:
     end = max(hammer, key=lambda i: p.dist(i, face))  # the handle's end, farthest from the face
     mid = 0.5 * (p.xyz[face] + p.xyz[end])
     handle = min(hammer, key=lambda i: float(np.linalg.norm(p.xyz[i] - mid)))  # held halfway along
-    fs = [
-        f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The hammer's face (keypoint {face}) ends against the block it knocked: within 5 cm of the block's top centre."""
-    block = {_mean(B)}
-    return np.linalg.norm(keypoints[{face}][:2] - block[:2]) - 0.05
-''',
-        f'''def stage1_path_constraint1(end_effector, keypoints):
-    """The hammer's face never goes into the block: at most 3 cm past the block's near side (keypoint {near})."""
-    block = {_mean(B)}
-    into = block[:2] - keypoints[{near}][:2]
-    return np.dot(keypoints[{face}][:2] - keypoints[{near}][:2], into) / (np.linalg.norm(into) + 1e-9) - 0.03
-''',
-        _on_table(p, "block", "block", 2),
-        _shape(p, "hammer", "hammer", 3),
-        _shape(p, "block", "block", 4),
+    both = [
+        (f"The hammer's face never goes into the block: at most 3 cm past the block's near side (keypoint {near}).",
+         f"    block = {_mean(B)}\n    into = block[:2] - keypoints[{near}][:2]\n"
+         f"    return np.dot(keypoints[{face}][:2] - keypoints[{near}][:2], into) / (np.linalg.norm(into) + 1e-9) - 0.03\n"),
+        _on_table(p, "block", "block"),
+        _shape(p, "hammer", "hammer"),
+        _shape(p, "block", "block"),
     ]
-    return fs, handle
+    goal = [
+        (f"At rest, the hammer's face (keypoint {face}) is against the block it knocked: within 3 cm of the block's "
+         "top centre.",
+         f"    block = {_mean(B)}\n    return np.linalg.norm(keypoints[{face}][:2] - block[:2]) - 0.03\n"),
+    ]
+    return both, [], goal, handle
 
 
-def _place(p: _Picker) -> tuple[list[str], int]:
+def _place(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     B, T = p.top("block"), p.on("target")
     bl = p.lowest("block")
     dz = float(p.xyz[bl, 2])  # the block stands on the table (z = 0): this keypoint's height above its bottom
@@ -227,94 +220,96 @@ def _place(p: _Picker) -> tuple[list[str], int]:
     bt = p.highest("bottle")
     r_bottle = 0.5 * p.dist(s1, s2, 2)
     r_clear = r_bottle + 0.5 * p.width("block") + 0.015
-    fs = [
-        f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The block is on the red target (its top's centre within 2 cm of the target's centre)."""
-    block = {_mean(B)}
-    target = {_mean(T)}
-    return np.linalg.norm(block[:2] - target[:2]) - 0.02
-''',
-        f'''def stage1_subgoal_constraint2(end_effector, keypoints):
-    """The block rests on the table at the end: its lowest keypoint {bl} back at {dz * 100:.1f} cm above the table (within 1 cm)."""
-    return np.abs(keypoints[{bl}][2] - {_f(dz)}) - 0.01
-''',
-        _on_table(p, "bottle", "water bottle", 1),
-        f'''def stage1_path_constraint2(end_effector, keypoints):
-    """The block keeps clear of the water bottle: at least {r_clear * 100:.1f} cm from its axis unless above its top."""
-    block = {_mean(B)}
-    axis = (keypoints[{s1}] + keypoints[{s2}]) / 2.0
-    near = {_f(r_clear)} - np.linalg.norm(block[:2] - axis[:2])
-    below = keypoints[{bt}][2] + 0.01 - keypoints[{bl}][2]
-    return np.minimum(near, below)
-''',
-        _shape(p, "block", "block", 3),
-        _stands(p, "bottle", "water bottle", 4),
+    both = [
+        _on_table(p, "bottle", "water bottle"),
+        _stands(p, "bottle", "water bottle"),
+        _shape(p, "block", "block"),
     ]
-    return fs, p.centre_kp(B)
+    moving = [
+        (f"The block keeps clear of the water bottle: at least {r_clear * 100:.1f} cm from its axis unless above its top.",
+         f"    block = {_mean(B)}\n    axis = (keypoints[{s1}] + keypoints[{s2}]) / 2.0\n"
+         f"    near = {_f(r_clear)} - np.linalg.norm(block[:2] - axis[:2])\n"
+         f"    below = keypoints[{bt}][2] + 0.01 - keypoints[{bl}][2]\n    return np.minimum(near, below)\n"),
+    ]
+    goal = [
+        ("At rest, the block is on the red target: its top's centre within 6 mm of the target's centre.",
+         f"    block = {_mean(B)}\n    target = {_mean(T)}\n    return np.linalg.norm(block[:2] - target[:2]) - 0.006\n"),
+        (f"At rest, the block stands on the table: its lowest keypoint {bl} back at {dz * 100:.1f} cm above the "
+         "table, within 5 mm.",
+         f"    return np.abs(keypoints[{bl}][2] - {_f(dz)}) - 0.005\n"),
+    ]
+    return both, moving, goal, p.centre_kp(B)
 
 
-def _open_lid(p: _Picker) -> tuple[list[str], int]:
+def _open_lid(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     L = p.top("lid")
     ll = p.lowest("lid")
     c1, c2 = p.sides("container")
     cb, ct = p.lowest("container"), p.highest("container")
     r = 0.5 * p.dist(c1, c2, 2)
     rest = float(p.xyz[ll, 2] - p.xyz[ct, 2])  # the lid's bottom above the container's top keypoint
-    fs = [
-        f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The lid is put down next to the container: 7 to 19 cm from its axis."""
-    lid = {_mean(L)}
-    axis = (keypoints[{c1}] + keypoints[{c2}]) / 2.0
-    d = np.linalg.norm(lid[:2] - axis[:2])
-    return np.maximum(0.07 - d, d - 0.19)
-''',
-        f'''def stage1_subgoal_constraint2(end_effector, keypoints):
-    """The lid lies on the table at the end (its lowest keypoint {ll} within 1.2 cm of the container's lowest {cb})."""
-    return np.abs(keypoints[{ll}][2] - keypoints[{cb}][2]) - 0.012
-''',
-        _on_table(p, "container", "container", 1),
-        f'''def stage1_path_constraint2(end_effector, keypoints):
-    """The lid never goes down into the container: its bottom never 1 cm below where it rests, {rest * 100:.1f} cm above keypoint {ct}."""
-    lid = {_mean(L)}
-    axis = (keypoints[{c1}] + keypoints[{c2}]) / 2.0
-    inside = {_f(r + 0.005)} - np.linalg.norm(lid[:2] - axis[:2])
-    below = keypoints[{ct}][2] + {_f(rest)} - keypoints[{ll}][2] - 0.01
-    return np.minimum(inside, below)
-''',
-        _shape(p, "lid", "lid", 3),
-        _stands(p, "container", "container", 4),
+    both = [
+        _on_table(p, "container", "container"),
+        _stands(p, "container", "container"),
+        _shape(p, "lid", "lid"),
     ]
-    return fs, p.highest("lid")
+    moving = [
+        (f"The lid never goes down into the container: its bottom never 1 cm below where it rests, {rest * 100:.1f} cm "
+         f"above keypoint {ct}.",
+         f"    lid = {_mean(L)}\n    axis = (keypoints[{c1}] + keypoints[{c2}]) / 2.0\n"
+         f"    inside = {_f(r + 0.005)} - np.linalg.norm(lid[:2] - axis[:2])\n"
+         f"    below = keypoints[{ct}][2] + {_f(rest)} - keypoints[{ll}][2] - 0.01\n"
+         "    return np.minimum(inside, below)\n"),
+    ]
+    goal = [
+        ("At rest, the lid is off and beside the container: 7 to 19 cm from its axis.",
+         f"    lid = {_mean(L)}\n    axis = (keypoints[{c1}] + keypoints[{c2}]) / 2.0\n"
+         "    d = np.linalg.norm(lid[:2] - axis[:2])\n    return np.maximum(0.07 - d, d - 0.19)\n"),
+        (f"At rest, the lid lies on the table: its lowest keypoint {ll} within 5 mm of the container's lowest {cb}.",
+         f"    return np.abs(keypoints[{ll}][2] - keypoints[{cb}][2]) - 0.005\n"),
+    ]
+    return both, moving, goal, p.highest("lid")
 
 
-def _pour(p: _Picker) -> tuple[list[str], int]:
+def _pour(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     cup = p.on("cup")
     t = p.highest("cup")
+    M = p.top("cup")  # the rim: the cup stands upright, so its highest keypoints ring its mouth
     close = [i for i in cup if i != t and p.dist(i, t, 2) < 0.02]
     b = min(close or [i for i in cup if i != t] or [t], key=lambda i: p.xyz[i, 2])
     s1, s2 = p.sides("bowl")
     bt = p.highest("bowl")
     r_in = 0.5 * p.dist(s1, s2, 2) - 0.015
-    fs = [
-        f'''def stage1_subgoal_constraint1(end_effector, keypoints):
-    """The cup is tipped over: its side (keypoints {b} to {t}) turned at least 60 degrees from upright."""
-    v = keypoints[{t}] - keypoints[{b}]
-    return v[2] / (np.linalg.norm(v) + 1e-9) - np.cos(np.radians(60.0))
-''',
-        f'''def stage1_subgoal_constraint2(end_effector, keypoints):
-    """The cup's rim (keypoint {t}) is over the bowl, inside its rim."""
-    bowl = (keypoints[{s1}] + keypoints[{s2}]) / 2.0
-    return np.linalg.norm(keypoints[{t}][:2] - bowl[:2]) - {_f(r_in)}
-''',
-        f'''def stage1_subgoal_constraint3(end_effector, keypoints):
-    """The cup's rim stays above the bowl's rim (keypoint {bt}): the cup does not dip into the bowl."""
-    return keypoints[{bt}][2] + 0.005 - keypoints[{t}][2]
-''',
-        _on_table(p, "bowl", "bowl", 1),
-        _shape(p, "cup", "cup", 2),
-        _stands(p, "bowl", "bowl", 3),
+    both = [
+        _on_table(p, "bowl", "bowl"),
+        _shape(p, "cup", "cup"),
+        _stands(p, "bowl", "bowl"),
     ]
-    return fs, t
+    goal = [
+        (f"At the end, the cup is tipped over: its side (keypoints {b} to {t}) turned at least 60 degrees from upright.",
+         f"    v = keypoints[{t}] - keypoints[{b}]\n    return v[2] / (np.linalg.norm(v) + 1e-9) - np.cos(np.radians(60.0))\n"),
+        ("At the end, the cup's mouth (the middle of its rim keypoints) is over the bowl, inside its rim.",
+         f"    mouth = {_mean(M)}\n    bowl = (keypoints[{s1}] + keypoints[{s2}]) / 2.0\n"
+         f"    return np.linalg.norm(mouth[:2] - bowl[:2]) - {_f(r_in)}\n"),
+        (f"At the end, the cup's rim stays above the bowl's rim (keypoint {bt}): the cup does not dip into the bowl.",
+         f"    return keypoints[{bt}][2] + 0.005 - keypoints[{t}][2]\n"),
+    ]
+    return both, [], goal, t
+
+
+def _functions(both: list[Spec], moving: list[Spec], goal: list[Spec]) -> list[str]:
+    """Stage 1 (the motion): `both` and `moving` as path constraints. Stage 2 (the end state, the last
+    1 - SETTLED of the rollout): `both` again and the goal, all as path constraints, so that the goal must
+    hold at every step of the end state (a goal met at one step only is a pass-through, not a result)."""
+    out, k = [], 0
+    for doc, body in [c for c in both + moving if c]:
+        k += 1
+        out.append(_fn(1, "path", k, doc, body))
+    k = 0
+    for doc, body in [c for c in goal + both if c]:
+        k += 1
+        out.append(_fn(2, "path", k, doc, body))
+    return out
 
 
 _TASKS = {"stack": _stack, "press": _press, "hammer": _hammer, "place-securely": _place,
@@ -335,17 +330,20 @@ def recorded_program(world: WorldSpec, keypoints: Keypoints) -> tuple[str, dict[
     if keypoints.count == 0:
         raise ValueError("recorded_program: no keypoints; propose keypoints on the observation first")
     task = world.task
-    funcs, grasp = _TASKS[task](_Picker(task, keypoints))
-    funcs = [f for f in funcs if f]
+    both, moving, goal, grasp = _TASKS[task](_Picker(task, keypoints))
+    funcs = _functions(both, moving, goal)
     header = (f"# Task: {world.instruction}.\n"
-              "# One stage spanning the whole motion: sub-goal constraints hold at the end, path\n"
-              "# constraints at every step. Costs are in metres; <= 0 means satisfied.\n")
+              f"# Stage 1 is the motion, stage 2 the end state (the last {round((1 - SETTLED) * 100)}% of the video):\n"
+              "# path constraints hold at every step of their stage, so the goal must hold throughout\n"
+              "# the end state. Costs are in metres (angles in radians); <= 0 means satisfied.\n")
     source = header + "\n" + HELPER + "\n\n" + "\n\n".join(funcs)
     meta = {
         "grasp_keypoint": int(grasp),
-        "grasp_keypoints": [int(grasp)],
-        "release_keypoints": [int(grasp) if releases(task) else -1],
-        "num_stages": 1,
+        # held through the motion; a placed object is let go at the end of it
+        "grasp_keypoints": [int(grasp), -1 if releases(task) else int(grasp)],
+        "release_keypoints": [int(grasp) if releases(task) else -1, -1],
+        "num_stages": 2,
+        "stage_bounds": [0.0, SETTLED, 1.0],
         "init_keypoint_positions": np.asarray(keypoints.xyz, dtype=np.float64).tolist(),
     }
     return source, meta

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.constraints import parse_program, scope_mask
 from pipeline.core.types import Keypoints, Observation
 from pipeline.sim._rollouts import SimPrivate
 from pipeline.sim._truth import keypoint_tracks
@@ -41,13 +42,18 @@ def compile_program(source: str) -> dict[str, object]:
 
 
 def program_values(world: WorldSpec, private: SimPrivate, i: int, kp: Keypoints, source: str, meta: dict,
-                   depth: np.ndarray | None = None) -> dict[str, float]:
-    """Worst value of each constraint over its scope (goal: last frame; path: every frame)."""
+                   depth: np.ndarray | None = None, squared_sum: bool = False) -> dict[str, float]:
+    """Worst value of each constraint over its scope (the pipeline's `scope_mask`: a sub-goal at its stage's
+    last frame, a path constraint at every frame of its stage); with `squared_sum`, its share of Eq. 2's
+    cost instead (the squared hinges summed over the scope)."""
     fns = compile_program(source)
     tracks = keypoint_tracks(world, private, i, kp, depth)
+    mask = scope_mask(parse_program(source, metadata=meta), len(tracks))
+    names = [c.name for c in parse_program(source, metadata=meta).constraints]
     g = meta["grasp_keypoint"]
     out = {}
     for name, fn in fns.items():
-        steps = [len(tracks) - 1] if "subgoal" in name else range(len(tracks))
-        out[name] = max(float(fn(tracks[t, g], tracks[t])) for t in steps)
+        steps = np.flatnonzero(mask[:, names.index(name)])
+        vals = [float(fn(tracks[t, g], tracks[t])) for t in steps]
+        out[name] = max(vals) if not squared_sum else float(sum(max(v, 0.0) ** 2 for v in vals))
     return out
