@@ -13,6 +13,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from emboalign_viz.bench.defects import roc_auc, rollout_rows
 from emboalign_viz.bench.optimize import bench_optimize
 from emboalign_viz.bench.rescore import bench_rescore
@@ -43,6 +45,9 @@ def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | N
     rows_all: list[dict[str, Any]] = []
     trials_out: list[dict[str, Any]] = []
     clean_accepted = accepted_trials = 0
+    accepted_labels: Counter[str] = Counter()
+    clean_available = 0  # trials with at least one clean rollout
+    plausibility_s: list[float] = []
     seeds = tuple(seeds) if seeds is not None else tuple(base_seed + k for k in range(trials))
     if not seeds:
         raise ValueError("bench_tasks: no seeds")
@@ -69,17 +74,22 @@ def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | N
             for v in VARIANTS:
                 table[v][task].append(bool(outcomes[v].success))
             acc = summary["accepted"]
+            clean_available += any(r.label == "clean" for r in captured["rows"])
             if acc is not None:
                 accepted_trials += 1
                 label = next(r.label for r in captured["rows"] if r.rollout == acc)
                 clean_accepted += label == "clean"
+                accepted_labels[label] += 1
+            dur = summary.get("stages", {}).get("plausibility", {}).get("duration_s")
+            if dur is not None:
+                plausibility_s.append(float(dur))
             for r in captured["rows"]:
                 rows_all.append({"task": task, "seed": seed, **asdict(r)})
             trials_out.append({"task": task, "seed": seed, "session": summary["session"], "accepted": acc,
                                "variants": {v: outcomes[v].success for v in VARIANTS}})
             progress(f"bench tasks: {task} seed {seed}: accepted {acc}, "
                      + ", ".join(f"{v} {'ok' if outcomes[v].success else 'fail'}" for v in VARIANTS))
-    return {
+    result = {
         "tasks": list(tasks),
         "trials": trials,
         "seeds": list(seeds),
@@ -88,9 +98,37 @@ def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | N
         "defects": defect_statistics(rows_all),
         "defects_per_task": {t: defect_statistics([r for r in rows_all if r["task"] == t]) for t in tasks},
         "clean_accepted": {"trials_with_acceptance": accepted_trials, "clean": clean_accepted,
-                           "rate": None if accepted_trials == 0 else clean_accepted / accepted_trials},
+                           "rate": None if accepted_trials == 0 else clean_accepted / accepted_trials,
+                           "trials_with_a_clean_rollout": clean_available,
+                           "rate_when_clean_exists": None if clean_available == 0 else clean_accepted / clean_available},
+        "accepted_defects": {lab: n for lab, n in sorted(accepted_labels.items()) if lab != "clean"},
+        "plausibility_s": {"median": None if not plausibility_s else round(float(np.median(plausibility_s)), 3),
+                           "max": None if not plausibility_s else round(max(plausibility_s), 3),
+                           "what": "the plausibility stage's wall time per trial (s_vis of every rollout, then "
+                                   "the diagnostics)"},
         "per_trial": trials_out,
         "wall_s": round(time.perf_counter() - t0, 2),
+    }
+    result["targets"] = ablation_targets(result)
+    return result
+
+
+def ablation_targets(result: dict[str, Any]) -> dict[str, Any]:
+    """Issue 10's ablation targets against a `bench_tasks` result: each with its figure and whether it holds."""
+    avg = result["average"]
+    ca = result["clean_accepted"]
+    accepted_defects = sum(result["accepted_defects"].values())
+    clean_rate = ca["rate_when_clean_exists"]
+    return {
+        "full_success_pct": {"figure": avg["+opt"], "target": ">= 70", "met": avg["+opt"] >= 70.0},
+        "ordering": {"figure": {v: avg[v] for v in VARIANTS},
+                     "target": "constraints-only < +selection < +opt and video-only < +selection",
+                     "met": avg["constraints-only"] < avg["+selection"] < avg["+opt"]
+                     and avg["video-only"] < avg["+selection"]},
+        "defects_accepted": {"figure": accepted_defects, "target": "0", "met": accepted_defects == 0},
+        "clean_accepted_pct": {"figure": None if clean_rate is None else round(100 * clean_rate, 1),
+                               "target": ">= 95 of the trials with a clean rollout",
+                               "met": clean_rate is not None and clean_rate >= 0.95},
     }
 
 
@@ -160,6 +198,16 @@ def format_bench_tasks(result: dict[str, Any]) -> str:
     rate = "-" if ca["rate"] is None else f"{100 * ca['rate']:.0f}%"
     lines.append(f"accepted rollout was clean in {ca['clean']}/{ca['trials_with_acceptance']} trials with an "
                  f"acceptance ({rate})")
+    if "rate_when_clean_exists" in ca:
+        lines.append(f"a clean rollout was accepted in {ca['clean']}/{ca['trials_with_a_clean_rollout']} trials that had one")
+    if "accepted_defects" in result:
+        acc = result["accepted_defects"]
+        lines.append("accepted defective rollouts: " + (", ".join(f"{k} x{v}" for k, v in acc.items()) or "none"))
+    ps = result.get("plausibility_s", {})
+    if ps.get("median") is not None:
+        lines.append(f"plausibility stage per trial: median {ps['median']:.2f} s, max {ps['max']:.2f} s")
+    for name, t in result.get("targets", {}).items():
+        lines.append(f"target {name}: {t['figure']} ({t['target']}: {'met' if t['met'] else 'NOT met'})")
     lines.append(f"wall {result['wall_s']:.0f} s")
     return "\n".join(lines)
 

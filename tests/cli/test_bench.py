@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from emboalign_viz.bench.defects import roc_auc
-from emboalign_viz.bench.tasks import bench_tasks, defect_statistics, format_bench_tasks
+from emboalign_viz.bench.tasks import ablation_targets, bench_tasks, defect_statistics, format_bench_tasks
 from emboalign_viz.cli.main import main
 from emboalign_viz.store.sessions import SessionStore
 from pipeline.graph.ablation import VARIANTS
@@ -33,6 +33,24 @@ def test_defect_statistics_by_criterion():
     assert d["clean"]["accepted"] == 1 and d["clean"]["passed_constraints_ranked_below"] == 1
 
 
+def _result(avg, accepted_defects, clean, with_clean):
+    return {"average": dict(zip(VARIANTS, avg)), "accepted_defects": accepted_defects,
+            "clean_accepted": {"rate_when_clean_exists": clean / with_clean}}
+
+
+def test_ablation_targets():
+    """Issue 10's targets: +Opt >= 70%, the paper's ordering, no defect accepted, a clean one in >= 95%."""
+    ok = ablation_targets(_result((20.0, 30.0, 60.0, 75.0), {}, 58, 60))
+    assert all(t["met"] for t in ok.values())
+    assert ok["clean_accepted_pct"]["figure"] == 96.7 and ok["full_success_pct"]["figure"] == 75.0
+    bad = ablation_targets(_result((65.0, 30.0, 60.0, 69.9), {"teleport": 1}, 56, 60))
+    assert [k for k, t in bad.items() if not t["met"]] == ["full_success_pct", "ordering", "defects_accepted",
+                                                           "clean_accepted_pct"]
+    assert bad["defects_accepted"]["figure"] == 1
+    # video-only must stay below +selection too
+    assert not ablation_targets(_result((20.0, 61.0, 60.0, 75.0), {}, 60, 60))["ordering"]["met"]
+
+
 def test_bench_tasks_small_run(tmp_path):
     result = bench_tasks(tasks=("stack",), trials=1, store=tmp_path, n_rollouts=4, n_frames=16,
                          progress=lambda text: None)
@@ -41,7 +59,12 @@ def test_bench_tasks_small_run(tmp_path):
         assert 0 <= result["table"][v]["stack"] <= 1
     rows = sum(d["count"] for k, d in result["defects"].items() if not k.startswith("_"))
     assert rows == 4  # every rollout of the one trial is counted once
+    ca = result["clean_accepted"]
+    assert ca["trials_with_a_clean_rollout"] == 1 and ca["clean"] <= 1
+    assert set(result["targets"]) == {"full_success_pct", "ordering", "defects_accepted", "clean_accepted_pct"}
+    assert result["plausibility_s"]["median"] > 0
     text = format_bench_tasks(result)
+    assert "target full_success_pct" in text and "plausibility stage per trial" in text
     assert "Constr.-only" in text and "+ Opt" in text and "/1" in text
     sessions = SessionStore(tmp_path).list()
     assert len(sessions) == 1 and "benchmark" in sessions[0].tags
