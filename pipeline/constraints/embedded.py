@@ -37,6 +37,21 @@ def _f(x: float) -> str:
     return f"{float(x):.4f}"
 
 
+def _nested(fn: str, ids: list[int]) -> str:
+    out = f"keypoints[{ids[0]}]"
+    for i in ids[1:]:
+        out = f"{fn}({out}, keypoints[{i}])"
+    return out
+
+
+def _box_centre(ids: list[int]) -> str:
+    """The middle of the keypoints' bounding box: a block's centre whichever of its faces they sit on
+    (the mean leans towards the side with more keypoints). Elementwise, so it evaluates batched."""
+    if len(ids) == 1:
+        return f"keypoints[{ids[0]}]"
+    return f"({_nested('np.minimum', ids)} + {_nested('np.maximum', ids)}) / 2.0"
+
+
 def _mean(ids: list[int]) -> str:
     if len(ids) == 1:
         return f"keypoints[{ids[0]}]"
@@ -120,8 +135,8 @@ def _shape(p: _Picker, name: str, label: str) -> tuple[str, str] | None:
     if pr is None:
         return None
     a, b, d0 = pr
-    return (f"The {label} keeps its shape: keypoints {a} and {b} stay {d0 * 100:.1f} cm apart.",
-            f"    return keypoint_distance_change(keypoints, {a}, {b}, {_f(d0)}) - 0.012\n")
+    return (f"The {label} keeps its shape: keypoints {a} and {b} stay {d0 * 100:.1f} cm apart (within 8 mm).",
+            f"    return keypoint_distance_change(keypoints, {a}, {b}, {_f(d0)}) - 0.008\n")
 
 
 def _stands(p: _Picker, name: str, label: str) -> tuple[str, str]:
@@ -141,7 +156,8 @@ Spec = tuple[str, str] | None  # (docstring, body) of one constraint; None: not 
 
 
 def _stack(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
-    G, R = p.top("green_block"), p.top("red_block")
+    G, R = p.on("green_block"), p.on("red_block")
+    GT, RT = p.top("green_block"), p.top("red_block")  # their top faces (the red top's height is where green lands)
     gl = p.lowest("green_block")
     gl0 = float(p.xyz[gl, 2])  # the green block stands on the table (z = 0): this keypoint's height above its bottom
     half = 0.9 * 0.5 * 0.5 * (p.width("red_block") + p.width("green_block")) / np.sqrt(2.0)
@@ -149,19 +165,19 @@ def _stack(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
         _on_table(p, "red_block", "red block"),
         _shape(p, "green_block", "green block"),
         ("The green block never sinks into the red block (no interpenetration).",
-         f"    green = {_mean(G)}\n    red = {_mean(R)}\n"
+         f"    green = {_box_centre(G)}\n    red = {_box_centre(R)}\n    red_top = {_mean(RT)}\n"
          f"    overlap = {_f(half)} - np.linalg.norm(green[:2] - red[:2])\n"
-         f"    below = red[2] - (keypoints[{gl}][2] - {_f(gl0)}) - 0.008\n"
-         "    return np.minimum(overlap, below)\n"),
+         f"    below = red_top[2] - (keypoints[{gl}][2] - {_f(gl0)}) - 0.004\n"
+         "    return np.where(overlap > 0.0, below, np.minimum(overlap, below))  # over the red block: how deep\n"),
     ]
     goal = [
-        ("At rest, the green block's top is centred over the red block's top (within 1 cm).",
-         f"    green = {_mean(G)}\n    red = {_mean(R)}\n    return np.linalg.norm(green[:2] - red[:2]) - 0.01\n"),
+        ("At rest, the green block is centred over the red block (the middles of their keypoints' boxes within 1 cm).",
+         f"    green = {_box_centre(G)}\n    red = {_box_centre(R)}\n    return np.linalg.norm(green[:2] - red[:2]) - 0.01\n"),
         (f"At rest, the green block sits on the red block's top: its low keypoint {gl}, {gl0 * 100:.1f} cm above its "
          "bottom, within 5 mm.",
-         f"    red = {_mean(R)}\n    return np.abs(keypoints[{gl}][2] - red[2] - {_f(gl0)}) - 0.005\n"),
+         f"    red_top = {_mean(RT)}\n    return np.abs(keypoints[{gl}][2] - red_top[2] - {_f(gl0)}) - 0.005\n"),
     ]
-    return both, [], goal, p.centre_kp(G)
+    return both, [], goal, p.centre_kp(GT)
 
 
 def _press(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
@@ -197,9 +213,9 @@ def _hammer(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     mid = 0.5 * (p.xyz[face] + p.xyz[end])
     handle = min(hammer, key=lambda i: float(np.linalg.norm(p.xyz[i] - mid)))  # held halfway along
     both = [
-        (f"The hammer's face never goes into the block: at most 3 cm past the block's near side (keypoint {near}).",
+        (f"The hammer's face never goes into the block: at most 1 cm past the block's near side (keypoint {near}).",
          f"    block = {_mean(B)}\n    into = block[:2] - keypoints[{near}][:2]\n"
-         f"    return np.dot(keypoints[{face}][:2] - keypoints[{near}][:2], into) / (np.linalg.norm(into) + 1e-9) - 0.03\n"),
+         f"    return np.dot(keypoints[{face}][:2] - keypoints[{near}][:2], into) / (np.linalg.norm(into) + 1e-9) - 0.01\n"),
         _on_table(p, "block", "block"),
         _shape(p, "hammer", "hammer"),
         _shape(p, "block", "block"),
@@ -228,8 +244,10 @@ def _place(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     moving = [
         (f"The block keeps clear of the water bottle: at least {r_clear * 100:.1f} cm from its axis unless above its top.",
          f"    block = {_mean(B)}\n    axis = (keypoints[{s1}] + keypoints[{s2}]) / 2.0\n"
-         f"    near = {_f(r_clear)} - np.linalg.norm(block[:2] - axis[:2])\n"
-         f"    below = keypoints[{bt}][2] + 0.01 - keypoints[{bl}][2]\n    return np.minimum(near, below)\n"),
+         f"    d = np.linalg.norm(block[:2] - axis[:2])\n"
+         f"    near = {_f(r_clear)} - d\n    touching = {_f(r_bottle + 0.5 * p.width('block'))} - d\n"
+         f"    below = keypoints[{bt}][2] + 0.01 - keypoints[{bl}][2]\n"
+         "    return np.where(touching > 0.0, below, np.minimum(near, below))  # through the bottle: how deep\n"),
     ]
     goal = [
         ("At rest, the block is on the red target: its top's centre within 6 mm of the target's centre.",
@@ -254,12 +272,12 @@ def _open_lid(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
         _shape(p, "lid", "lid"),
     ]
     moving = [
-        (f"The lid never goes down into the container: its bottom never 1 cm below where it rests, {rest * 100:.1f} cm "
-         f"above keypoint {ct}.",
+        (f"The lid never goes down into the container: while over it, its bottom never 4 mm below where it rests, "
+         f"{rest * 100:.1f} cm above keypoint {ct}.",
          f"    lid = {_mean(L)}\n    axis = (keypoints[{c1}] + keypoints[{c2}]) / 2.0\n"
-         f"    inside = {_f(r + 0.005)} - np.linalg.norm(lid[:2] - axis[:2])\n"
-         f"    below = keypoints[{ct}][2] + {_f(rest)} - keypoints[{ll}][2] - 0.01\n"
-         "    return np.minimum(inside, below)\n"),
+         f"    over = {_f(r + 0.5 * p.width('lid'))} - np.linalg.norm(lid[:2] - axis[:2])\n"
+         f"    below = keypoints[{ct}][2] + {_f(rest)} - keypoints[{ll}][2] - 0.004\n"
+         "    return np.where(over > 0.0, below, np.minimum(over, below))  # over the container: how deep\n"),
     ]
     goal = [
         ("At rest, the lid is off and beside the container: 7 to 19 cm from its axis.",
@@ -291,8 +309,9 @@ def _pour(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
         ("At the end, the cup's mouth (the middle of its rim keypoints) is over the bowl, inside its rim.",
          f"    mouth = {_mean(M)}\n    bowl = (keypoints[{s1}] + keypoints[{s2}]) / 2.0\n"
          f"    return np.linalg.norm(mouth[:2] - bowl[:2]) - {_f(r_in)}\n"),
-        (f"At the end, the cup's rim stays above the bowl's rim (keypoint {bt}): the cup does not dip into the bowl.",
-         f"    return keypoints[{bt}][2] + 0.005 - keypoints[{t}][2]\n"),
+        (f"At the end, the cup pours from above: its mouth at least 2 cm above the bowl's rim (keypoint {bt}), not "
+         "dipped into the bowl.",
+         f"    mouth = {_mean(M)}\n    return keypoints[{bt}][2] + 0.02 - mouth[2]\n"),
     ]
     return both, [], goal, t
 
