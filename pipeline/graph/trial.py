@@ -390,8 +390,22 @@ class Trial(StageGraph):
         grasped = grasped_mask(self.program, kp.instance_ids)
         evaluator = self.sandbox.evaluator(self.program, grasped)
         traj, trace = optimize(xi0, kp.xyz, grasped, evaluator, self.scope_mask(), self.program.names,
-                               self.config.optimize, ctx)
+                               self.config.optimize, ctx, scene_xyz=self._scene_of(xi0))
         return OptimizeResult(trajectory=traj, trace=trace)
+
+    def _scene_of(self, xi0: Trajectory) -> np.ndarray | None:
+        """(T, K, 3): the lifted tracks of the rollout `xi0` was retargeted from (the video's scene
+        around the grasped object); None for any other start (the observation's keypoints, static)."""
+        if not xi0.source.startswith("retarget:"):
+            return None
+        try:
+            tr3 = self.outputs["depth"].get(int(xi0.source.split(":", 1)[1]))
+        except (ValueError, KeyError, AttributeError):
+            return None
+        if tr3 is None or tr3.xyz.shape[0] != xi0.T_world_ee.shape[0]:
+            return None
+        grasped = grasped_mask(self.program, self.outputs["keypoints"].instance_ids)
+        return tr3.xyz if np.isfinite(tr3.xyz[:, ~grasped]).all() else None
 
     def _stage_execute(self, ctx):
         traj = self.outputs["optimize"].trajectory

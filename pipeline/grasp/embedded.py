@@ -33,6 +33,12 @@ class AntipodalConfig:
     seed: int = 0
     prefer_top_down: bool = True  # score approach along -world z
     complete_symmetric: bool = True  # add the unseen back by symmetry before sampling (one view)
+    finger_half_width: float = 0.011  # the fingers sweep a slab this far either side of the closing line ...
+    finger_reach: float = 0.052  # ... from this far up the approach axis (the fingers' length) ...
+    finger_tip: float = 0.006  # ... to this far past the TCP
+    span_slack: float = 0.01  # a pair is refused when the seen points in that slab span more than its
+    # width + this along the closing axis: the symmetric completion invents faces on an object that is
+    # not symmetric (a hammer), and the fingers would close on the whole object there, not on the pair
 
 
 # Weights of the grasp score (they sum to 1, so quality is in [0, 1]).
@@ -119,6 +125,7 @@ class AntipodalGrasp:
         P_all = P[np.isfinite(P).all(axis=1)]
         if len(P_all) < 8:
             raise GraspError(f"object {object_name!r}: only {len(P_all)} valid points; need at least 8")
+        seen = P_all
         if cfg.complete_symmetric and normals is None:
             P_all = complete_by_symmetry(P_all)
         rng = np.random.default_rng(cfg.seed)
@@ -168,7 +175,12 @@ class AntipodalGrasp:
         s_margin = np.clip(1.0 - width / cfg.max_width, 0.0, 1.0)
         score = _W_ANTIPODAL * s_anti + _W_CENTRE * s_centre + _W_APPROACH * s_approach + _W_MARGIN * s_margin
         # Ties broken by the pair's indices so that the result never depends on sort stability.
-        best = int(np.lexsort((jj, ii, -score))[0])
+        order = np.lexsort((jj, ii, -score))
+        best = _first_closing_on_its_pair(order, mid, u, width, seen, cfg)
+        if best is None:
+            raise GraspError(
+                f"object {object_name!r}: every antipodal pair closes on more of the seen object than its "
+                f"own width (+{cfg.span_slack * 100:.0f} mm); no grasp within max_width={cfg.max_width:.3f} m")
         x = u[best]
         R = _grasp_frame(x)
         unique_pairs = np.unique(np.minimum(ii, jj) * len(P) + np.maximum(ii, jj)).size
@@ -184,3 +196,34 @@ class AntipodalGrasp:
         )
 
 
+def _first_closing_on_its_pair(order: np.ndarray, mid: np.ndarray, u: np.ndarray, width: np.ndarray,
+                               seen: np.ndarray, cfg: AntipodalConfig, batch: int = 64) -> int | None:
+    """The best-ranked pair (of `order`) whose fingers would close on its own width of the seen object.
+
+    Pair k's fingers sweep a slab around its closing axis u[k] through mid[k]: `cfg.finger_half_width`
+    either side of it (along the grasp frame's y) and from `cfg.finger_reach` up the approach axis to
+    `cfg.finger_tip` past the TCP. The seen points in that slab span some length along u[k]; the
+    fingers close on all of it, so a pair whose span exceeds width[k] + `cfg.span_slack` would not
+    be held as sampled. Candidates are checked in score order, `batch` at a time.
+    """
+    down = np.array([0.0, 0.0, -1.0])
+    for lo in range(0, len(order), batch):
+        ks = order[lo:lo + batch]
+        x = u[ks]
+        z = down[None, :] - (x @ down)[:, None] * x  # the approach of `_grasp_frame`, batched
+        side = np.linalg.norm(z, axis=1) < 1e-6
+        z[side] = np.array([0.0, 1.0, 0.0])[None, :] - x[side, 1:2] * x[side]
+        z /= np.linalg.norm(z, axis=1, keepdims=True)
+        y = np.cross(z, x)
+        rel = seen[None, :, :] - mid[ks, None, :]  # (B, P, 3)
+        a = np.einsum("bpk,bk->bp", rel, x)
+        b = np.einsum("bpk,bk->bp", rel, y)
+        c = np.einsum("bpk,bk->bp", rel, z)
+        inside = (np.abs(b) <= cfg.finger_half_width) & (c >= -cfg.finger_reach) & (c <= cfg.finger_tip)
+        lo_a = np.where(inside, a, np.inf).min(axis=1)
+        hi_a = np.where(inside, a, -np.inf).max(axis=1)
+        span = np.where(inside.any(axis=1), hi_a - lo_a, 0.0)
+        ok = np.flatnonzero(span <= width[ks] + cfg.span_slack)
+        if ok.size:
+            return int(ks[ok[0]])
+    return None

@@ -10,7 +10,9 @@ Objective:  sum_c sum_{t in scope(c)} max(0, c(ee_t, k_t))^2
 
 k_t: the grasped object's keypoints are fixed in the gripper frame, k_ee = inv(T_world_grasp) k_obs
 with T_world_grasp = xi0_0 (the grasp pose at t = 0), and follow the gripper, k_t = T(xi_t) k_ee;
-all other keypoints stay where the observation put them. ee_t = p_t.
+every other keypoint is where the scene puts it at t: the rollout's lifted track when xi0 was
+retargeted from a rollout (the video's prediction of how the rest of the scene moves, e.g. a block
+the hammer pushes), else where the observation put it. ee_t = p_t.
 
 Every evaluation of constraint values is one call of the evaluator (the sandbox IPC, the expensive
 unit), batched over all configurations that are needed at once.
@@ -46,6 +48,7 @@ class Problem:
         evaluator: ConstraintEvaluator,
         mask: np.ndarray,
         config: OptimizeConfig,
+        scene_xyz: np.ndarray | None = None,
     ) -> None:
         self.evaluator = evaluator
         self.mask = mask.astype(bool)
@@ -67,6 +70,8 @@ class Problem:
         self.T_world_grasp = Ts[0].copy()
         self.keypoints = np.asarray(keypoints_xyz, dtype=np.float64)
         self.grasped = np.asarray(grasped, dtype=bool)
+        # (T, K, 3) where the keypoints that do not move with the gripper are at each timestep
+        self.scene = None if scene_xyz is None else np.asarray(scene_xyz, dtype=np.float64)
         self.z0 = self.encode(self.p0, np.zeros_like(self.p0))
         self.k_ee = transform_points(invert_pose(self.T_world_grasp), self.keypoints[self.grasped])
         self.C = self.mask.shape[1]
@@ -104,7 +109,10 @@ class Problem:
         """
         p, r = self.decode(z, tidx)
         R = rotvec_to_matrix(r) @ self.R0[tidx]
-        kp = np.broadcast_to(self.keypoints, (len(tidx),) + self.keypoints.shape).copy()
+        if self.scene is None:
+            kp = np.broadcast_to(self.keypoints, (len(tidx),) + self.keypoints.shape).copy()
+        else:
+            kp = self.scene[tidx].copy()
         kp[:, self.grasped] = np.einsum("bij,gj->bgi", R, self.k_ee) + p[:, None, :]
         values = np.asarray(self.evaluator(p, kp), dtype=np.float64)
         self.calls += 1
@@ -184,7 +192,8 @@ class Problem:
 
 
 def check_inputs(
-    xi0: Trajectory, keypoints_xyz: np.ndarray, grasped: np.ndarray, mask: np.ndarray, names: tuple[str, ...]
+    xi0: Trajectory, keypoints_xyz: np.ndarray, grasped: np.ndarray, mask: np.ndarray, names: tuple[str, ...],
+    scene_xyz: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Validate the shapes of `optimize`'s inputs; returns (keypoints (K,3), grasped (K,), mask (T,C))."""
     Ts = np.asarray(xi0.T_world_ee)
@@ -202,4 +211,10 @@ def check_inputs(
         raise ValueError(f"mask should be a (T, C) = ({T}, C) bool array, got {m.shape} {m.dtype}.")
     if len(names) != m.shape[1]:
         raise ValueError(f"names has {len(names)} entries but mask has C = {m.shape[1]} columns.")
+    if scene_xyz is not None:
+        sc = np.asarray(scene_xyz)
+        if sc.shape != (T, kp.shape[0], 3):
+            raise ValueError(f"Shape of scene_xyz should be (T, K, 3) = ({T}, {kp.shape[0]}, 3), got {sc.shape}.")
+        if not np.isfinite(sc[:, ~g]).all():
+            raise ValueError("scene_xyz: the keypoints not on the grasped object should be finite at every timestep.")
     return kp, g, m

@@ -48,6 +48,7 @@ def optimize(
     ctx: StageContext | None = None,
     *,
     solver: str = "blockwise",
+    scene_xyz: np.ndarray | None = None,
 ) -> tuple[Trajectory, OptTrace]:
     """Solve Eq. 6 from xi0 with SLSQP and a batched finite-difference gradient.
 
@@ -67,6 +68,8 @@ def optimize(
             in the trace. "joint": one SLSQP problem over all timesteps' variables, value and
             batched gradient shared per evaluator call. `trace.params["method"]` names the one
             that ran (`METHOD` or `METHOD_JOINT`).
+        scene_xyz: (T, K, 3) where the keypoints not on the grasped object are at each timestep (the
+            rollout's lifted tracks when xi0 was retargeted from it); None: where `keypoints_xyz` puts them.
 
     Returns:
         The optimized trajectory (source "optimized") and the trace of every iterate.
@@ -74,10 +77,10 @@ def optimize(
     if solver not in ("blockwise", "joint"):
         raise ValueError(f"solver: expected 'blockwise' or 'joint', got {solver!r}")
     ctx = ctx or StageContext()
-    kp, g, m = check_inputs(xi0, keypoints_xyz, grasped, mask, names)
+    kp, g, m = check_inputs(xi0, keypoints_xyz, grasped, mask, names, scene_xyz)
     ctx.check()
     t_start = time.perf_counter()
-    prob = Problem(xi0, kp, g, evaluator, m, config)
+    prob = Problem(xi0, kp, g, evaluator, m, config, scene_xyz)
     T = prob.T
     Z0 = prob.z0.copy()
     notes: list[str] = []

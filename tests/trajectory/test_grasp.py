@@ -7,6 +7,8 @@ from pipeline.core.geometry import is_rotation
 from pipeline.core.types import Camera, Observation
 from pipeline.grasp.base import GraspError, object_points
 from pipeline.grasp.embedded import AntipodalConfig, AntipodalGrasp, estimate_normals
+from pipeline.sim import make_world, observe
+from pipeline.sim._execute import grasp_holds
 
 
 def box_cloud(centre, size, step=0.003):
@@ -57,6 +59,25 @@ def test_cylinder_grasp_width_is_the_diameter_and_is_deterministic():
     # the contacts face each other through the axis
     radial = a.contacts[:, :2] - [0.3, 0.1]
     assert radial[0] @ radial[1] < -0.0008
+
+
+def test_a_hammer_seen_head_first_is_not_grasped_along_its_length():
+    """Tabletop hammer, seed 6: the taller head is nearest the camera and the handle goes away from it.
+    The symmetric completion mirrors the cloud about the head's top, which gives the head's front face a
+    phantom partner 3.2 cm behind it, a pair that looks antipodal along the handle; the fingers would
+    close on the whole 20 cm hammer there. The sampler must pick a grasp the hammer's real shape allows
+    (the executor's own check, `grasp_holds`, says whether it does)."""
+    w = make_world("hammer", 6)
+    obs = observe(w)
+    iid = next(i for i, n in obs.instance_names.items() if n == "hammer")
+    P = object_points(obs, iid)
+    g = AntipodalGrasp().grasp(P, None, "hammer")
+    holds, width, why = grasp_holds(w, "hammer", g.T_world_grasp)
+    assert holds, why
+    assert abs(width - g.width) < 0.01, (width, g.width)  # the fingers meet the width the sampler reported
+    unchecked = AntipodalGrasp(AntipodalConfig(span_slack=10.0)).grasp(P, None, "hammer")
+    held, _, why_not = grasp_holds(w, "hammer", unchecked.T_world_grasp)
+    assert not held and "across the fingers" in why_not  # what the check is there for
 
 
 def test_too_wide_object_raises_with_a_reason():

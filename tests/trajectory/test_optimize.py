@@ -148,3 +148,29 @@ def test_constraints_only_ablation_from_the_heuristic_start():
     traj, _ = optimize(start, kp, g, ev, mask, names, replace(OptimizeConfig(), lam=1e-3))
     # a penalty, not a hard constraint: the residual excess is about lam * displacement
     assert np.linalg.norm(_final_keypoint(traj, start, kp) - TARGET) < 0.0105
+
+
+def test_the_scene_moves_as_the_rollout_says():
+    """With `scene_xyz`, a keypoint off the grasped object is where the rollout put it at each step (a block
+    pushed ahead of the hammer), not where the observation had it: a goal relative to it follows it."""
+    T = 10
+    xi0, kp, g, _, mask, names = _problem(T)
+
+    def evaluator(ee, k):  # keypoint 0 ends within 1 cm of keypoint 2, wherever keypoint 2 is
+        goal = np.linalg.norm(k[:, 0] - k[:, 2], axis=1) - 0.01
+        return np.stack([goal, 0.02 - ee[:, 2]], axis=1)
+
+    scene = np.broadcast_to(kp, (T, 3, 3)).copy()
+    scene[:, 2] = TARGET  # the rollout shows keypoint 2 at TARGET (the observation had it at (0.6, 0.3, 0))
+    cfg = replace(OptimizeConfig(), lam=1e-3)
+    moved, _ = optimize(xi0, kp, g, evaluator, mask, names, cfg, scene_xyz=scene)
+    static, _ = optimize(xi0, kp, g, evaluator, mask, names, cfg)
+    assert np.linalg.norm(_final_keypoint(moved, xi0, kp) - TARGET) < 0.0101
+    # without it the goal aims at the observation's keypoint 2 (as low as the 2 cm floor lets it go)
+    assert np.linalg.norm(_final_keypoint(static, xi0, kp)[:2] - kp[2, :2]) < 0.0101
+    with pytest.raises(ValueError, match=r"scene_xyz should be \(T, K, 3\) = \(10, 3, 3\)"):
+        optimize(xi0, kp, g, evaluator, mask, names, cfg, scene_xyz=scene[:5])
+    bad = scene.copy()
+    bad[3, 2] = np.nan
+    with pytest.raises(ValueError, match="should be finite"):
+        optimize(xi0, kp, g, evaluator, mask, names, cfg, scene_xyz=bad)
