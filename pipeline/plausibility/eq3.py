@@ -91,3 +91,24 @@ def s_vis_from_latents(z_pred: np.ndarray, z_obs: np.ndarray) -> tuple[np.ndarra
     return per_anchor.mean(axis=1), per_anchor
 
 
+
+
+def patch_discrepancy(z_pred: np.ndarray | torch.Tensor, z_obs: np.ndarray | torch.Tensor,
+                      top_k: int | None = None) -> np.ndarray:
+    """Eq. 3 summand over patches: 1 - cos per patch, then the mean over all patches or over the `top_k` largest.
+
+    Args:
+        z_pred: (..., P, D) predicted latents of P patches (or tokens).
+        z_obs: (..., P, D) observed latents, same shape.
+        top_k: None averages every patch (V-JEPA-2's mean over target tokens); k averages the k most
+            surprising patches (a defect that is small in the frame is not diluted by the static background).
+
+    Returns:
+        (...) float64 discrepancies in [0, 2].
+    """
+    d = cosine_discrepancy(z_pred, z_obs)
+    if top_k is None or top_k >= d.shape[-1]:
+        return d.mean(axis=-1)
+    if top_k < 1:
+        raise ValueError(f"patch_discrepancy: top_k should be >= 1 or None, got {top_k}.")
+    return np.partition(d, d.shape[-1] - top_k, axis=-1)[..., -top_k:].mean(axis=-1)

@@ -19,7 +19,7 @@ centre crop to the model's `crop_size`, ImageNet mean / std, the same settings a
 
 How to pick it: `plausibility_backend("vjepa2", checkpoint=..., device="cuda", dtype="bfloat16")`
 (or the name "vjepa2:<checkpoint or local path>"); `plausibility_backend("embedded")` gives the
-CPU stand-in of `pipeline.plausibility.embedded`. The weights are never downloaded by the pipeline: fetch
+CPU stand-in, the latent world model of `pipeline.plausibility.latent_world`. The weights are never downloaded by the pipeline: fetch
 them on a machine with network (`huggingface-cli download facebook/vjepa2-vitl-fpc64-256`), then
 copy the Hugging Face cache (or pass `cache_dir`) or pass the local folder as `checkpoint`.
 transformers comes with the optional extra: `pip install 'emboalign-viz[models]'`.
@@ -39,6 +39,7 @@ from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.core.types import Plausibility, RolloutSet
 from pipeline.plausibility.embedded import EmbeddedPlausibility, EmbeddedPlausibilityConfig
+from pipeline.plausibility.latent_world import LatentWorldConfig, LatentWorldModel
 from pipeline.plausibility.eq3 import PlausibilityBackend, common_length, cosine_discrepancy
 from pipeline.plausibility.eq3 import anchor_indices as _anchor_indices
 
@@ -275,18 +276,21 @@ class VJEPA2Plausibility:
         )
 
 
-_NAMES = ("embedded", "vjepa2")
+_NAMES = ("embedded", "fixed-features", "vjepa2")
 
 
 def plausibility_backend(name: str, **options: Any) -> PlausibilityBackend:
     """Build the plausibility backend called `name` with its config fields as keyword options.
 
-    Names: "embedded" (EmbeddedPlausibilityConfig fields), "vjepa2" (VJEPA2PlausibilityConfig
+    Names: "embedded" (the latent world model, LatentWorldConfig fields), "fixed-features" (the former
+    stand-in, EmbeddedPlausibilityConfig fields), "vjepa2" (VJEPA2PlausibilityConfig
     fields, plus `model=` for an already built VJEPA2Model) or "vjepa2:<checkpoint>" (the same, with
     the checkpoint given in the name).
     """
     kind, _, checkpoint = name.partition(":")
     if kind == "embedded" and not checkpoint:
+        return LatentWorldModel(LatentWorldConfig(**options))
+    if kind == "fixed-features" and not checkpoint:
         return EmbeddedPlausibility(EmbeddedPlausibilityConfig(**options))
     if kind == "vjepa2":
         model = options.pop("model", None)

@@ -8,7 +8,7 @@ The tasks, contact models and thresholds are written down in docs/tasks.md.
 from pipeline.core.config import TASKS
 from pipeline.sim._execute import MAX_PENETRATION_M, SUCCESS_THRESHOLDS, execute
 from pipeline.sim._render import observe
-from pipeline.sim._rollouts import SimPrivate, generate_rollouts, rendered_depth
+from pipeline.sim._rollouts import SimPrivate, clean_videos, generate_rollouts, rendered_depth
 from pipeline.sim._world import WorldSpec, make_world
 
 __all__ = [
@@ -20,6 +20,7 @@ __all__ = [
     "make_world",
     "observe",
     "generate_rollouts",
+    "clean_videos",
     "rendered_depth",
     "execute",
 ]

@@ -140,6 +140,39 @@ def generate_rollouts(world: WorldSpec, n: int = 16, t: int = 48, seed: int = 0,
     return videos, private
 
 
+def clean_videos(world: WorldSpec, n: int, t: int = 48, seed: int = 0) -> list[np.ndarray]:
+    """N CLEAN rollout videos of the task (frames only, no labels or truth): training data for a learned model.
+
+    The same scripted motion as `generate_rollouts` with every rollout labelled "clean", drawn from a random
+    stream of its own (so a (world, seed) pair gives different motions than `generate_rollouts`).
+
+    Args:
+        world: the scene (`make_world`).
+        n: number of rollouts (>= 1).
+        t: frames per rollout (>= 2).
+        seed: rollout seed; the same (world, n, t, seed) gives identical frames bit for bit.
+
+    Returns:
+        list of n (t, H, W, 3) uint8 RGB arrays.
+    """
+    if n < 1:
+        raise ValueError(f"clean_videos: n should be >= 1, got {n}")
+    if t < 2:
+        raise ValueError(f"clean_videos: t should be >= 2, got {t}")
+    renderer = renderer_for(world)
+    videos = []
+    for i in range(n):
+        m: Motion = script_rollout(world, t, "clean", _rng(world, seed, 2, i))
+        truth = RolloutTruth(label="clean", params=m.params, poses=m.poses, deform=m.deform, visible=m.visible,
+                             T_world_ee=m.ee, gripper_width=m.width, gain=m.gain)
+        frames = np.empty((t, world.height, world.width, 3), dtype=np.uint8)
+        layer = renderer.static_layer(truth.frame_state(0), truth.static_objects())
+        for k in range(t):
+            frames[k] = renderer.render(truth.frame_state(k), layer=layer)[0]
+        videos.append(frames)
+    return videos
+
+
 def simulate_truth(world: WorldSpec, n: int, t: int, seed: int = 0) -> SimPrivate:
     """The ground truth `generate_rollouts` renders (the same labels and motions), without frames."""
     labels = default_labels(n, _rng(world, seed, 0))
@@ -167,4 +200,4 @@ def rendered_depth(world: WorldSpec, private: SimPrivate, i: int) -> np.ndarray:
     return out
 
 
-__all__ = ["SimPrivate", "RolloutTruth", "generate_rollouts", "rendered_depth", "simulate_truth", "default_labels", "LABELS"]
+__all__ = ["SimPrivate", "RolloutTruth", "clean_videos", "generate_rollouts", "rendered_depth", "simulate_truth", "default_labels", "LABELS"]

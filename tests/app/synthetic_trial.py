@@ -63,7 +63,7 @@ class SyntheticTrial(Trial):
 
     def _stage_plausibility(self, ctx):
         scores = t.Scores(plausibility=S.plausibility(N), diagnostics=tuple(S.diagnostics(i) for i in range(N)))
-        return self._body("plausibility", ctx, scores, "embedded:fixed-features+linear-predictor")
+        return self._body("plausibility", ctx, scores, "embedded:latent-world-model@000000000000")
 
     def _stage_tracking(self, ctx):
         return self._body("tracking", ctx, t.Tracks(tracks=(S.track2d(0), S.track2d(2))), "embedded:lk")

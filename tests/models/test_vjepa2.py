@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 from pipeline.core.types import Rollout, RolloutSet
 from pipeline.plausibility.embedded import EmbeddedPlausibility, EmbeddedPlausibilityConfig
+from pipeline.plausibility.latent_world import LatentWorldModel
 from pipeline.plausibility.vjepa2 import (
     DEFAULT_CHECKPOINT,
     VJEPA2Plausibility,
@@ -177,4 +178,5 @@ def test_bad_options_are_rejected(transformers):
         backend(model).score(rollouts(1, frames=5))
     with pytest.raises(ValueError, match="unknown backend"):
         plausibility_backend("vjepa3")
-    assert isinstance(plausibility_backend("embedded", context=C, predict=M), EmbeddedPlausibility)
+    assert isinstance(plausibility_backend("embedded"), LatentWorldModel)
+    assert isinstance(plausibility_backend("fixed-features", context=C, predict=M), EmbeddedPlausibility)

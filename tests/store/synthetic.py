@@ -89,7 +89,7 @@ def rollout_set(n: int = 3) -> t.RolloutSet:
 
 def plausibility(n: int = 3) -> t.Plausibility:
     return t.Plausibility(s_vis=np.linspace(0.1, 0.3, n), per_anchor=np.arange(n * 2, dtype=float).reshape(n, 2),
-                          anchors=np.array([2, 4]), context=2, predict=1, backend="embedded:fixed-features+linear-predictor")
+                          anchors=np.array([2, 4]), context=2, predict=1, backend="embedded:latent-world-model@000000000000")
 
 
 def track2d(i: int = 0) -> t.Track2D:
