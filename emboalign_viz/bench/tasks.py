@@ -152,6 +152,8 @@ def defect_statistics(rows: list[dict[str, Any]]) -> dict[str, Any]:
     for r in rows:
         by_label[r["label"]].append(r)
     clean_scores = [r["s_vis"] for r in by_label.get("clean", [])]
+    centred = _trial_centred(rows)
+    clean_centred = [centred[id(r)] for r in by_label.get("clean", [])]
     out: dict[str, Any] = {}
     for label, rs in sorted(by_label.items()):
         criteria = Counter(r["criterion"].split(":")[0] for r in rs)
@@ -165,9 +167,28 @@ def defect_statistics(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "passed_constraints_ranked_below": criteria.get("ranked-below", 0),
             "by_constraint": dict(constraints.most_common()),
             "s_vis_auc_vs_clean": None if label == "clean" else roc_auc([r["s_vis"] for r in rs], clean_scores),
+            "s_vis_auc_within_trial": None if label == "clean" else roc_auc([centred[id(r)] for r in rs], clean_centred),
         }
     defective = [r["s_vis"] for r in rows if r["label"] != "clean"]
     out["_all_defects"] = {"s_vis_auc_vs_clean": roc_auc(defective, clean_scores), "count": len(defective)}
+    return out
+
+
+def _trial_centred(rows: list[dict[str, Any]]) -> dict[int, float]:
+    """Each row's s_vis minus the median s_vis of its trial (task, seed), by id(row).
+
+    Selection only ranks the rollouts of one trial against each other, so the AUC of these centred
+    scores ("within trial") is what selection sees; the pooled AUC also compares scenes whose clean
+    rollouts differ in level (a task with a fast arm move scores higher everywhere).
+    """
+    by_trial: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        by_trial[(r.get("task"), r.get("seed"))].append(r)
+    out: dict[int, float] = {}
+    for rs in by_trial.values():
+        med = float(np.median([r["s_vis"] for r in rs]))
+        for r in rs:
+            out[id(r)] = float(r["s_vis"]) - med
     return out
 
 
@@ -184,14 +205,16 @@ def format_bench_tasks(result: dict[str, Any]) -> str:
                      + f"{result['average'][v]:>8.1f}%")
     lines += ["", "Selection against the injected defects (all rollouts lifted):",
               f"{'defect':<18}{'count':>6}{'accepted':>9}{'rej.cost':>9}{'rej.diag':>9}{'ranked<':>8}"
-              f"{'AUC s_vis':>10}  rejecting constraints"]
+              f"{'AUC s_vis':>10}{'in trial':>9}  rejecting constraints"]
     for label, d in result["defects"].items():
         if label.startswith("_"):
             continue
         auc = "-" if d["s_vis_auc_vs_clean"] is None else f"{d['s_vis_auc_vs_clean']:.2f}"
+        within = d.get("s_vis_auc_within_trial")
+        within = "-" if within is None else f"{within:.2f}"
         cons = ", ".join(f"{n} x{c}" for n, c in list(d["by_constraint"].items())[:3])
         lines.append(f"{label:<18}{d['count']:>6}{d['accepted']:>9}{d['rejected_by_constraints']:>9}"
-                     f"{d['rejected_by_diagnostics']:>9}{d['passed_constraints_ranked_below']:>8}{auc:>10}  {cons}")
+                     f"{d['rejected_by_diagnostics']:>9}{d['passed_constraints_ranked_below']:>8}{auc:>10}{within:>9}  {cons}")
     all_auc = result["defects"].get("_all_defects", {}).get("s_vis_auc_vs_clean")
     ca = result["clean_accepted"]
     lines.append(f"s_vis ROC AUC, all defects vs clean: {'-' if all_auc is None else f'{all_auc:.2f}'}")

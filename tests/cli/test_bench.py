@@ -33,6 +33,18 @@ def test_defect_statistics_by_criterion():
     assert d["clean"]["accepted"] == 1 and d["clean"]["passed_constraints_ranked_below"] == 1
 
 
+def test_within_trial_auc_compares_rollouts_of_one_scene():
+    """Two scenes at different levels: each teleport is above its own scene's clean rollouts, but the
+    pooled AUC mixes the levels. Centred per trial, the ranking selection sees is perfect."""
+    def row(task, label, s):
+        return {"task": task, "seed": 0, "label": label, "s_vis": s, "status": "rejected", "criterion": "x"}
+    rows = [row("a", "clean", 0.10), row("a", "clean", 0.12), row("a", "teleport", 0.20),
+            row("b", "clean", 0.50), row("b", "clean", 0.52), row("b", "teleport", 0.60)]
+    d = defect_statistics(rows)
+    assert d["teleport"]["s_vis_auc_vs_clean"] == 0.75  # 0.20 is below both clean rollouts of scene b
+    assert d["teleport"]["s_vis_auc_within_trial"] == 1.0
+
+
 def _result(avg, accepted_defects, clean, with_clean):
     return {"average": dict(zip(VARIANTS, avg)), "accepted_defects": accepted_defects,
             "clean_accepted": {"rate_when_clean_exists": clean / with_clean}}
