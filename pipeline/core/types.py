@@ -172,7 +172,7 @@ class Plausibility:
     anchors: np.ndarray  # (S,) int frame index of each anchor (last context frame)
     context: int  # C
     predict: int  # M
-    backend: str  # "embedded:fixed-features+linear-predictor" or "vjepa2:<checkpoint>"
+    backend: str  # "embedded:latent-world-model@<sha256[:12]>" or "vjepa2:<checkpoint>"
 
 
 @dataclass(frozen=True)
@@ -184,6 +184,10 @@ class Track2D:
     visible: np.ndarray  # (T, K) bool
     fb_error: np.ndarray  # (T, K) float64 forward-backward error, pixels (0 at frame 0)
     backend: str
+    # A tracker's support points, when it tracks some (None otherwise, and in older sessions):
+    support_uv: np.ndarray | None = None  # (T, S, 2) float32 pixels
+    support_visible: np.ndarray | None = None  # (T, S) bool: seen and moving with its object
+    support_instance: np.ndarray | None = None  # (S,) int32 instance id of each support point
 
 
 @dataclass(frozen=True)

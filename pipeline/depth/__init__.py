@@ -3,6 +3,7 @@
 - `base.py`: the `VideoDepth` Protocol and the stage function `lift_rollout`.
 - `lifting.py`: the affine fit (alpha, beta) to the observation depth, back-projection, depth sampling.
 - `completion.py`: what a keypoint no longer seen is doing (occluded, vanished, held).
+- `rigid.py`: each object's motion fitted in 3D from a tracker's support points, carrying its keypoints.
 - `calibration.py`: turning a relative inverse-depth video into metres (tied frames, one affine map).
 - `embedded.py`: `EmbeddedDepth` (`EmbeddedDepthConfig`), the simulator's depth under an unknown affine map.
 - Real backends, one file each: `depth_anything.py` (`DepthAnythingV2Depth`), `files.py` (`FileDepth`),

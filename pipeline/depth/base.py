@@ -1,8 +1,10 @@
 """The depth-and-lifting stage (paper Sec. III-B, steps (ii)-(iv)): its backend Protocol and the stage function.
 
 A video depth model gives relative depth for every frame of a rollout; `lift_rollout` calibrates it
-on the observation's depth at frame 0 (alpha, beta), lifts the 2D tracks into the world and decides
-what every keypoint that is no longer seen is doing (`completion.py`).
+on the observation's depth at frame 0 (alpha, beta), lifts the 2D tracks into the world, carries the
+keypoints of every object whose rigid motion its support points fix (`rigid.py`, when the tracker
+gives support tracks) and decides what every other keypoint that is no longer seen is doing
+(`completion.py`).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from pipeline.core.context import StageContext
 from pipeline.core.types import Keypoints, Observation, Rollout, Track2D, Track3D
 from pipeline.depth.completion import complete_tracks
 from pipeline.depth.lifting import fit_affine, lift
+from pipeline.depth.rigid import lift_rigid
 
 
 class VideoDepth(Protocol):
@@ -53,4 +56,7 @@ def lift_rollout(depth: VideoDepth, rollout: Rollout, track2d: Track2D, observat
     fit = fit_affine(d_hat[0], observation.depth)
     track3d = lift(track2d, d_hat, fit, observation.camera, backend=depth.name)
     calibrated = fit.alpha * d_hat + fit.beta
-    return complete_tracks(track3d, track2d, calibrated, keypoints.instance_ids, observation.camera)
+    # With a tracker's support points, each object's motion is fitted in 3D and carries its keypoints
+    # (`rigid.py`); what is left is completed.
+    return lift_rigid(track3d, track2d, calibrated, observation.depth, observation.instance_masks, keypoints.xyz,
+                      keypoints.instance_ids, observation.camera, complete_tracks)

@@ -30,8 +30,8 @@ from pipeline import constraints, depth, grasp, plausibility, rollouts, tracking
 from pipeline.core.config import PipelineConfig
 from pipeline.depth import EmbeddedDepth, EmbeddedDepthConfig
 from pipeline.grasp import AntipodalConfig, AntipodalGrasp
-from pipeline.plausibility import EmbeddedPlausibility, EmbeddedPlausibilityConfig
-from pipeline.tracking import LKConfig, LucasKanadeTracker
+from pipeline.plausibility import LatentWorldConfig, LatentWorldModel
+from pipeline.tracking import RigidSupportTracker
 
 # The backends of each stage with a choice, by name (the flag's value up to the first ":").
 STAGE_BACKENDS: dict[str, dict[str, str]] = {
@@ -118,10 +118,10 @@ class Backends:
 def embedded_backends(config: PipelineConfig, rendered_depth: Callable[[int], np.ndarray]) -> Backends:
     """The offline CPU backends; the embedded depth backend reads `rendered_depth(rollout index)`."""
     return Backends(
-        plausibility=EmbeddedPlausibility(
-            EmbeddedPlausibilityConfig(context=config.plausibility_context, predict=config.plausibility_predict)
+        plausibility=LatentWorldModel(
+            LatentWorldConfig(context=config.plausibility_context, predict=config.plausibility_predict)
         ),
-        tracker=LucasKanadeTracker(LKConfig()),
+        tracker=RigidSupportTracker(),
         depth=EmbeddedDepth(rendered_depth, EmbeddedDepthConfig(seed=config.seed)),
         grasp=AntipodalGrasp(AntipodalConfig(seed=config.seed)),
     )

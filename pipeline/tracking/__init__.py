@@ -2,6 +2,9 @@
 
 - `base.py`: the `Tracker` Protocol and the stage function `track_rollout`.
 - `embedded.py`: `LucasKanadeTracker` (`LKConfig`), OpenCV's pyramidal Lucas-Kanade with checks.
+- `rigid.py`: `RigidSupportTracker` (`RigidSupportConfig`), the embedded backend: LK on many support
+  points per instance, each instance's rigid motion fitted per frame (RANSAC PnP on the observation's
+  depth) and carrying its keypoints.
 - `cotracker3.py`: `CoTracker3` (`CoTrackerConfig`), the paper's tracker (CC BY-NC 4.0).
 
 `BACKENDS` maps each `--tracker` name to where its class lives ("module:Class"); importing this package
@@ -10,10 +13,12 @@ loads no model.
 
 from pipeline.tracking.base import Tracker, track_rollout
 from pipeline.tracking.embedded import LKConfig, LucasKanadeTracker
+from pipeline.tracking.rigid import RigidSupportConfig, RigidSupportTracker
 
 BACKENDS: dict[str, str] = {
-    "embedded": "pipeline.tracking.embedded:LucasKanadeTracker",
+    "embedded": "pipeline.tracking.rigid:RigidSupportTracker",
     "cotracker3": "pipeline.tracking.cotracker3:CoTracker3",
 }
 
-__all__ = ["BACKENDS", "LKConfig", "LucasKanadeTracker", "Tracker", "track_rollout"]
+__all__ = ["BACKENDS", "LKConfig", "LucasKanadeTracker", "RigidSupportConfig", "RigidSupportTracker", "Tracker",
+           "track_rollout"]

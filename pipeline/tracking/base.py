@@ -1,11 +1,13 @@
 """The tracking stage (paper Sec. III-B, step (i)): its backend Protocol and the stage function.
 
 The paper tracks with CoTracker (`cotracker3.py`); the embedded backend is OpenCV's Lucas-Kanade
-(`embedded.py`). The stage graph tracks one rollout at a time, in the order selection asks for them.
+(`embedded.py`) on rigid support points, each object's motion fitted per frame (`rigid.py`). The stage
+graph tracks one rollout at a time, in the order selection asks for them.
 """
 
 from __future__ import annotations
 
+import inspect
 from typing import Protocol
 
 import numpy as np
@@ -34,5 +36,9 @@ class Tracker(Protocol):
 def track_rollout(tracker: Tracker, rollout: Rollout, keypoints: Keypoints, observation: Observation,
                   ctx: StageContext) -> Track2D:
     """The tracking stage on one rollout: the keypoints from frame 0, with the observation's instance
-    masks as the tracker's support."""
+    masks as the tracker's support (and the observation itself, its depth and camera, for a tracker
+    whose `track` takes `observation`)."""
+    if "observation" in inspect.signature(tracker.track).parameters:
+        return tracker.track(rollout, keypoints.uv, ctx, support_mask=observation.instance_masks,
+                             observation=observation)
     return tracker.track(rollout, keypoints.uv, ctx, support_mask=observation.instance_masks)

@@ -36,6 +36,7 @@ class LKConfig:
     # runs on grey levels and follows a grey occluder (the gripper) sliding over a coloured object.
     # Off by default: measured on the tabletop it fixes place-securely but breaks stack, where the
     # points that slid onto the gripper were the only ones still following the carried block.
+    reacquire_support: bool = True  # lost support points are re-acquired too (every fourth frame)
     redetect_score: float = 0.8  # an instance with no visible point is searched for by its frame-0
     # appearance (colour, masked, a few scales); a match at least this good (normalised
     # correlation) proposes where its points went, each then verified by LK from frame 0
@@ -60,7 +61,7 @@ def lk_step(
     P = pts.shape[0]
     if P == 0:
         return np.zeros((0, 2)), np.zeros(0, bool), np.zeros(0)
-    H, W = prev.shape
+    H, W = prev.shape[:2]
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, config.max_iter, config.epsilon)
     lk = dict(
         winSize=(config.win, config.win),
@@ -170,6 +171,19 @@ class LucasKanadeTracker:
         features per instance are tracked beside the queries; a lost query is then re-acquired
         from the support points of its own instance.
         """
+        uv, visible, fb_error, _ = self._track_points(rollout, query_uv, ctx, support_mask)
+        Kq = np.asarray(query_uv).shape[0]
+        return Track2D(rollout=rollout.index, uv=uv[:, :Kq].copy(), visible=visible[:, :Kq].copy(),
+                       fb_error=fb_error[:, :Kq].copy(), backend=self.name)
+
+    def _track_points(self, rollout: Rollout, query_uv: np.ndarray, ctx: StageContext | None,
+                      support_mask: np.ndarray | None, hook=None):
+        """Every point (the queries, then the support points): (T, P, 2) uv, (T, P) visible,
+        (T, P) fb error and (P,) instance of each point (0 without a support mask).
+
+        `hook(t, frame_t, images, uv, visible, fb_error, groups)`, when given, is called after frame t
+        is tracked and before it seeds frame t + 1 (`images`: the LK images of frames 0..t): it may
+        correct frame t's points in place."""
         ctx = ctx or StageContext()
         frames = np.asarray(rollout.frames)
         if frames.ndim != 4 or frames.shape[3] != 3 or frames.dtype != np.uint8:
@@ -184,8 +198,9 @@ class LucasKanadeTracker:
         if support_mask is not None and np.shape(support_mask) != (H, W):
             raise ValueError(f"LucasKanadeTracker.track: support_mask should have shape ({H}, {W}), "
                              f"got {np.shape(support_mask)}.")
-        gray0 = cv2.cvtColor(np.ascontiguousarray(frames[0]), cv2.COLOR_RGB2GRAY)
-        pts0, groups = self._with_support(q, gray0, support_mask)
+        gray0 = self._image(frames[0])
+        pts0, groups = self._with_support(q, cv2.cvtColor(np.ascontiguousarray(frames[0]), cv2.COLOR_RGB2GRAY),
+                                          support_mask)
         Kq, Kn = q.shape[0], pts0.shape[0]
         uv = np.zeros((T, Kn, 2))
         visible = np.zeros((T, Kn), dtype=bool)
@@ -205,7 +220,7 @@ class LucasKanadeTracker:
             d0[groups[:, None] != groups[None, :]] = np.inf
         for t in range(1, T):
             ctx.check()
-            gray = cv2.cvtColor(np.ascontiguousarray(frames[t]), cv2.COLOR_RGB2GRAY)
+            gray = self._image(frames[t])
             grays.append(gray)
             uv[t] = uv[t - 1]
             active = np.flatnonzero(visible[t - 1])
@@ -218,7 +233,7 @@ class LucasKanadeTracker:
             lost = lost[visible[last_seen[lost], lost]]
             # Re-acquisition is tried for the queries every frame and for support points every
             # fourth frame: they only guide, and there are many of them.
-            if t % 4:
+            if t % 4 or not self.config.reacquire_support:
                 lost = lost[lost < Kq]
             if lost.size:
                 self._reacquire(t, lost, grays, uv, visible, fb_error, last_seen, d0)
@@ -229,10 +244,15 @@ class LucasKanadeTracker:
                 off = ~_colour_matches(frames[t], uv[t, vis], ref_chroma[vis], self.config.chroma_tol)
                 visible[t, vis[off]] = False
                 fb_error[t, vis[off]] = np.nan
+            if hook is not None:
+                hook(t, frames[t], grays, uv, visible, fb_error, groups)
             last_seen[visible[t]] = t
             ctx.progress(t / (T - 1), f"tracking rollout {rollout.index}: frame {t + 1}/{T}")
-        return Track2D(rollout=rollout.index, uv=uv[:, :Kq].copy(), visible=visible[:, :Kq].copy(),
-                       fb_error=fb_error[:, :Kq].copy(), backend=self.name)
+        return uv, visible, fb_error, groups
+
+    def _image(self, frame: np.ndarray) -> np.ndarray:
+        """The image LK runs on: grey levels."""
+        return cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
 
     def _with_support(self, q: np.ndarray, gray0: np.ndarray, support_mask: np.ndarray | None):
         """The queries followed by support corners per instance; and each point's instance."""
