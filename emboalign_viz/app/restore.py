@@ -16,7 +16,7 @@ from pipeline.core.types import STAGES
 from pipeline.depth.files import FileDepth
 from pipeline.graph import UPSTREAM, StageRecord, Trial
 from pipeline.graph import fingerprint_of as _fingerprint
-from pipeline.graph.backends import BackendChoice, apply_choice
+from pipeline.graph.backends import BackendChoice, apply_choice, restore_former_embedded
 from pipeline.rollouts.folder import FolderVideos
 
 # Where `emboalign-viz import` stores how the rollout videos were resampled and where they and their
@@ -48,6 +48,9 @@ def trial_from_session(session, *, sandbox: Any = None) -> Trial:
             apply_choice(trial, BackendChoice.from_dict(session.backends))
         except ValueError as e:
             raise SessionError(f"{session.path / 'manifest.json'}: backends: {e}")
+    recorded = {stage: rec.backend for stage in ("plausibility", "tracking")
+                if (rec := session.latest_record(stage, "done")) is not None}
+    restore_former_embedded(trial, recorded)  # an older session keeps the embedded backends it was run with
     if world is None:  # an imported scene: its rollout videos / depth files backends
         restore_import_backends(session, trial)
     if world is not None and "sim_private" in eval_only:

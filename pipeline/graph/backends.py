@@ -30,8 +30,8 @@ from pipeline import constraints, depth, grasp, plausibility, rollouts, tracking
 from pipeline.core.config import PipelineConfig
 from pipeline.depth import EmbeddedDepth, EmbeddedDepthConfig
 from pipeline.grasp import AntipodalConfig, AntipodalGrasp
-from pipeline.plausibility import LatentWorldConfig, LatentWorldModel
-from pipeline.tracking import RigidSupportTracker
+from pipeline.plausibility import EmbeddedPlausibility, EmbeddedPlausibilityConfig, LatentWorldConfig, LatentWorldModel
+from pipeline.tracking import LKConfig, LucasKanadeTracker, RigidSupportTracker
 
 # The backends of each stage with a choice, by name (the flag's value up to the first ":").
 STAGE_BACKENDS: dict[str, dict[str, str]] = {
@@ -150,6 +150,39 @@ class Lazy:
         if attr.startswith("_"):
             raise AttributeError(attr)
         return getattr(self.get(), attr)
+
+
+def _former_plausibility(config: PipelineConfig) -> Any:
+    return EmbeddedPlausibility(EmbeddedPlausibilityConfig(context=config.plausibility_context,
+                                                           predict=config.plausibility_predict))
+
+
+# Embedded backends that were the default before, by the name a session's stage records carry: a
+# session made with one keeps it when it is opened again (its stored outputs stay current, and a re-run
+# gives what it gave), while a new trial gets today's.
+FORMER_EMBEDDED: dict[str, dict[str, Callable[[PipelineConfig], Any]]] = {
+    "plausibility": {EmbeddedPlausibility.name: _former_plausibility},
+    "tracking": {LucasKanadeTracker.name: lambda config: LucasKanadeTracker(LKConfig())},
+}
+
+
+def restore_former_embedded(trial, recorded: dict[str, str]) -> list[str]:
+    """Put back the former embedded backend of each stage whose record names one (`FORMER_EMBEDDED`).
+
+    Args:
+        trial: the trial rebuilt from a session (its backends are today's embedded ones).
+        recorded: stage -> the backend name of its latest done record.
+
+    Returns:
+        The stages whose backend was put back.
+    """
+    changes: dict[str, Any] = {}
+    for stage, former in FORMER_EMBEDDED.items():
+        name = recorded.get(stage)
+        if name in former and getattr(trial.backends, _FIELD[stage]).name != name:
+            changes[_FIELD[stage]] = former[name](trial.config)
+    trial.backends = replace(trial.backends, **changes)
+    return [s for s in FORMER_EMBEDDED if _FIELD[s] in changes]
 
 
 def load(spec: str) -> Any:

@@ -110,7 +110,9 @@ def stage_params(stage: str, inputs: GraphInputs) -> dict[str, Any]:
     if stage == "retarget":
         return {}
     if stage == "optimize":
-        return {"optimize": c.optimize.__dict__, "scope_mode": c.scope_mode}
+        # "scene": the keypoints off the grasped object follow the rollout's lifted tracks (before
+        # that they were static; a session optimized that way shows this stage as stale)
+        return {"optimize": c.optimize.__dict__, "scope_mode": c.scope_mode, "scene": "rollout"}
     if stage == "execute":
         return {"executor": TabletopExecutor.name if inputs.has_world else "none"}
     raise KeyError(stage)

@@ -47,11 +47,19 @@ def test_every_stage_output_loads_as_the_current_dataclasses(old_session):
 
 
 def test_the_current_graph_computes_the_fingerprints_the_old_one_stored(old_session):
+    """Every stage but optimize (and execute, below it) hashes what it hashed then: the session keeps
+    the embedded plausibility and tracking backends its records name. The optimizer changed since (the
+    keypoints off the grasped object follow the rollout, `"scene": "rollout"`), so its fingerprint does."""
     with trial_from_session(old_session) as trial:
+        assert trial.backends.plausibility.name == "embedded:fixed-features+linear-predictor"
+        assert trial.backends.tracker.name == "embedded:opencv-lk"
         for stage in STAGES:
             stored = old_session.latest_record(stage, "done")
-            assert trial.fingerprint(stage) == stored.inputs, stage
-    assert stale_in_session(old_session) == {}
+            if stage in ("optimize", "execute"):
+                assert trial.fingerprint(stage) != stored.inputs, stage
+            else:
+                assert trial.fingerprint(stage) == stored.inputs, stage
+    assert stale_in_session(old_session) == {}  # the session itself is consistent
 
 
 def test_the_restored_trial_rescores_the_stored_costs_exactly(old_session):
@@ -68,5 +76,9 @@ def test_the_restored_trial_runs_the_optimizer_to_the_stored_trajectory(old_sess
     stored = old_session.load_output("optimize")
     with trial_from_session(old_session) as trial:
         again = trial.optimize_from(trial.outputs["retarget"])
-    np.testing.assert_array_equal(again.trajectory.T_world_ee, stored.trajectory.T_world_ee)
-    assert again.trace.objective[-1] == stored.trace.objective[-1]
+    # The rollout's red block does not move, but its lifted track sits about 2 mm above the observation's
+    # keypoints at the end: the last pose, which the goal sets, moves by that much; the rest stays.
+    a, b = again.trajectory.T_world_ee, stored.trajectory.T_world_ee
+    np.testing.assert_allclose(a[:-1], b[:-1], atol=1e-4)
+    assert np.abs(a[-1, :3, 3] - b[-1, :3, 3]).max() < 0.003
+    np.testing.assert_allclose(a[-1, :3, :3], b[-1, :3, :3], atol=1e-3)
