@@ -164,6 +164,7 @@ def _stack(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     both = [
         _on_table(p, "red_block", "red block"),
         _shape(p, "green_block", "green block"),
+        _stands(p, "green_block", "green block"),  # carried upright: a tilt would not sit flat on red
         ("The green block never sinks into the red block (no interpenetration).",
          f"    green = {_box_centre(G)}\n    red = {_box_centre(R)}\n    red_top = {_mean(RT)}\n"
          f"    overlap = {_f(half)} - np.linalg.norm(green[:2] - red[:2])\n"
@@ -240,6 +241,7 @@ def _place(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
         _on_table(p, "bottle", "water bottle"),
         _stands(p, "bottle", "water bottle"),
         _shape(p, "block", "block"),
+        _stands(p, "block", "block"),
     ]
     moving = [
         (f"The block keeps clear of the water bottle: at least {r_clear * 100:.1f} cm from its axis unless above its top.",
@@ -270,6 +272,7 @@ def _open_lid(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
         _on_table(p, "container", "container"),
         _stands(p, "container", "container"),
         _shape(p, "lid", "lid"),
+        _stands(p, "lid", "lid"),
     ]
     moving = [
         (f"The lid never goes down into the container: while over it, its bottom never 4 mm below where it rests, "
