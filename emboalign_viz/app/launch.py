@@ -17,6 +17,7 @@ import viser
 from emboalign_viz.app.opening import demo_state, open_state
 from emboalign_viz.app.robot_link import new_token
 from emboalign_viz.app.server import App, serve
+from emboalign_viz.examples import example as failure_example
 from emboalign_viz.runner import resolve_store
 from emboalign_viz.store import SessionStore
 from pipeline.core.config import TASKS
@@ -80,18 +81,23 @@ def _wait_forever(app: App) -> None:
 
 
 def demo(task: str = "stack", seed: int = 0, host: str = LOCALHOST, port: int = DEFAULT_PORT,
-         store: Path | None = None, *, block: bool = True, out: TextIO | None = None) -> App:
-    """`emboalign-viz demo`: a fresh session on the embedded tabletop, served."""
+         store: Path | None = None, *, block: bool = True, out: TextIO | None = None,
+         example: str | None = None) -> App:
+    """`emboalign-viz demo`: a fresh session on the embedded tabletop (or the failure-mode `example`),
+    served with the "Sessions" folder, from which the other failure-mode examples open in one click."""
     out = out or sys.stdout
     if task not in TASKS:
         raise ValueError(f"--task: unknown task {task!r}; expected one of {', '.join(TASKS)}")
+    config = None if example is None else failure_example(example).config()
+    root = resolve_store(store)
     server, url = start_server(host, port, out=out)
     try:
-        state = demo_state(task, seed, store)
+        state = demo_state(task, seed, root, config=config)
     except BaseException:
         server.stop()
         raise
-    app = serve(state, server, url=url, dispatch_token=dispatch_token_for(host, out))
+    app = serve(state, server, url=url, picker=lambda: SessionStore(root),
+                dispatch_token=dispatch_token_for(host, out))
     out.write(f"session {state.session.path}\nopen {url}\n")
     out.flush()
     if block:

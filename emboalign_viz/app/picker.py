@@ -1,4 +1,5 @@
-"""The session picker of `emboalign-viz app`: a "Sessions" folder to open a stored session or start a demo."""
+"""The session picker of `emboalign-viz app` and `demo`: a "Sessions" folder to open a stored session, start
+a demo, or open one of the failure-mode examples."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import viser
 
 from emboalign_viz.app.opening import demo_state, open_state
 from emboalign_viz.app.state import AppState
+from emboalign_viz.examples import EXAMPLES
 from pipeline.core.config import TASKS
 
 
@@ -42,7 +44,11 @@ class SessionPicker:
             self.task = gui.add_dropdown("Task", list(TASKS), initial_value="stack")
             self.seed = gui.add_number("Seed", 0, step=1)
             self.new_button = gui.add_button("New demo session", icon=viser.Icon.PLUS)
+            examples = [ex.label for ex in EXAMPLES] or ["–"]
+            self.example = gui.add_dropdown("Failure-mode example", examples, initial_value=examples[0])
+            self.example_button = gui.add_button("Open example", icon=viser.Icon.BUG, disabled=not EXAMPLES)
         self.open_button.on_click(lambda _: self.open_selected())
+        self.example_button.on_click(lambda _: self.open_example())
         self.refresh_button.on_click(lambda _: self.refresh())
         self.new_button.on_click(lambda _: self.new_demo())
         self.refresh()
@@ -73,6 +79,19 @@ class SessionPicker:
             return False
         self.app.open_state(state)
         self.info.content = f"opened `{path.name}`"
+        return True
+
+    def open_example(self) -> bool:
+        """Start the picked failure-mode example (`emboalign_viz.examples`) as a new session and open it."""
+        ex = next((e for e in EXAMPLES if e.label == self.example.value), None)
+        if ex is None:
+            self.info.content = "_no failure-mode example picked_"
+            return False
+        store = self.store_fn()
+        state = demo_state(config=ex.config(), store=store.root)
+        self.app.open_state(state)
+        self.refresh()
+        self.info.content = f"example `{state.session.session_id}`: {ex.shows}"
         return True
 
     def new_demo(self) -> None:

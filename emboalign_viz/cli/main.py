@@ -1,7 +1,7 @@
 """`emboalign-viz`: the argument tree, and which command module runs each command.
 
 Every command is a thin layer over functions that the tests call directly; each command group has
-its module here (`run`, `app`, `bench`, `constraints`, `report`, `robot`, `imports`, `gpu`, `session`).
+its module here (`run`, `app`, `bench`, `constraints`, `report`, `robot`, `imports`, `gpu`, `session`, `world_model`).
 `app` and `robot` are imported when their command runs, so `--help` and the other commands do not
 load viser or open3d.
 """
@@ -20,6 +20,7 @@ from emboalign_viz.cli.imports import cmd_import
 from emboalign_viz.cli.report import cmd_report
 from emboalign_viz.cli.run import cmd_run
 from emboalign_viz.cli.session import cmd_session
+from emboalign_viz.cli.world_model import cmd_world_model
 from emboalign_viz.store import SessionError
 from pipeline.core.config import FALLBACKS, SCOPE_MODES, TASKS
 
@@ -77,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--store", type=Path, default=None)
+    p.add_argument("--example", default=None, metavar="MODE",
+                   help="start one of the failure-mode examples instead (e.g. depth-estimation; docs/tasks.md)")
     p = sub.add_parser("open", help="serve a stored session in the browser")
     p.add_argument("session_dir", type=Path)
     p.add_argument("--host", default="127.0.0.1")
@@ -181,6 +184,14 @@ def build_parser() -> argparse.ArgumentParser:
                                          "(skips cleanly without a GPU)", add_help=False)
     p.add_argument("gpu_args", nargs=argparse.REMAINDER, help="options of emboalign_viz/bench/gpu.py (--help)")
 
+    p = sub.add_parser("world-model", help="the embedded plausibility backend's latent world model")
+    wsub = p.add_subparsers(dest="world_model", required=True)
+    w = wsub.add_parser("train", help="train it self-supervised on clean rollouts of training seeds (>= 10000)")
+    w.add_argument("--seeds", default=None, help="training world seeds per task, A-B or a list (default 10000-10007)")
+    w.add_argument("--out", type=Path, default=None, help="weights file to write (default: the shipped weights)")
+    w.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the shipped weights')")
+    w.add_argument("--json", action="store_true")
+
     p = sub.add_parser("session", help="sessions on disk")
     ssub = p.add_subparsers(dest="session", required=True)
     s = ssub.add_parser("validate", help="check a session directory against the schema")
@@ -204,7 +215,7 @@ def _cmd_robot(args) -> int:
 
 HANDLERS = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session,
             "report": cmd_report, "demo": _cmd_app, "open": _cmd_app, "app": _cmd_app,
-            "robot-sim": _cmd_robot, "dispatch": _cmd_robot, "import": cmd_import}
+            "robot-sim": _cmd_robot, "dispatch": _cmd_robot, "import": cmd_import, "world-model": cmd_world_model}
 
 
 def main(argv: list[str] | None = None) -> int:
