@@ -39,13 +39,34 @@ class FailureExample:
         return cfg
 
 
-EXAMPLES: tuple[FailureExample, ...] = ()
+EXAMPLES: tuple[FailureExample, ...] = (
+    FailureExample(
+        "video-generation-quality", "open-lid", 200,
+        "the most plausible rollout that passes the constraints (0) has the lid sink into the container before it "
+        "comes off; s_vis ranks it first and the program's depth check misses it: the executed lid enters the "
+        "container by 9 mm"),
+    FailureExample(
+        "vlm-keypoint-referring", "hammer", 2,
+        "at half resolution the block has keypoints on its top only, so the program's \"lowest keypoint\" of the "
+        "block is 3 cm up: \"the block stays on the table\" fails on every frame of clean rollouts too, even on "
+        "their true tracks",
+        {"width": 160, "height": 120}),
+    FailureExample(
+        "retargeting-failure", "stack", 206,
+        "a clean rollout (3) is accepted and tracked well (3D median 0.8 mm), but the rigid fit of the small "
+        "carried block, half covered by the gripper, tilts it: the executed green block enters the red one by 14 mm"),
+    FailureExample(
+        "other", "place-securely", 200,
+        "nothing is accepted: the tracker loses the carried block, so every clean rollout's end state misses the "
+        "target; the Rollouts tab shows each rejection"),
+)
 
 
 def example(mode: str) -> FailureExample:
-    """The example of a failure mode (its id, e.g. "depth-estimation", or its label); a clear error otherwise."""
+    """The example of a failure mode (its id, e.g. "retargeting-failure", its name, or the app's label of the
+    example); a clear error otherwise."""
     for ex in EXAMPLES:
-        if mode in (ex.mode, FAILURE_MODE_LABELS[ex.mode]):
+        if mode in (ex.mode, FAILURE_MODE_LABELS[ex.mode], ex.label):
             return ex
     known = ", ".join(ex.mode for ex in EXAMPLES) or "none"
     raise ValueError(f"--example: no example of failure mode {mode!r}; expected one of: {known}")

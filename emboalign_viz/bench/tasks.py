@@ -59,6 +59,8 @@ def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | N
             captured: dict[str, Any] = {}
 
             def hook(trial, session, captured=captured):
+                rec = trial.records.get("plausibility")  # before the variants re-run it as "reused" (0 s)
+                captured["plausibility_s"] = None if rec is None else float(rec.duration_s)
                 outcomes = run_variants(trial)
                 labels = tuple(trial.sim_private.labels)
                 rows = rollout_rows(trial, labels)
@@ -80,7 +82,7 @@ def bench_tasks(tasks: tuple[str, ...] = TASKS, trials: int = 3, store: Path | N
                 label = next(r.label for r in captured["rows"] if r.rollout == acc)
                 clean_accepted += label == "clean"
                 accepted_labels[label] += 1
-            dur = summary.get("stages", {}).get("plausibility", {}).get("duration_s")
+            dur = captured.get("plausibility_s")
             if dur is not None:
                 plausibility_s.append(float(dur))
             for r in captured["rows"]:

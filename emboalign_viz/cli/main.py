@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--store", type=Path, default=None)
     p.add_argument("--example", default=None, metavar="MODE",
-                   help="start one of the failure-mode examples instead (e.g. depth-estimation; docs/tasks.md)")
+                   help="start one of the failure-mode examples instead (e.g. retargeting-failure; docs/tasks.md)")
     p = sub.add_parser("open", help="serve a stored session in the browser")
     p.add_argument("session_dir", type=Path)
     p.add_argument("--host", default="127.0.0.1")
