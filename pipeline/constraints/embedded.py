@@ -358,7 +358,10 @@ def recorded_program(world: WorldSpec, keypoints: Keypoints) -> tuple[str, dict[
               f"# Stage 1 is the motion, stage 2 the end state (the last {round((1 - SETTLED) * 100)}% of the video):\n"
               "# path constraints hold at every step of their stage, so the goal must hold throughout\n"
               "# the end state. Costs are in metres (angles in radians); <= 0 means satisfied.\n")
-    source = header + "\n" + HELPER + "\n\n" + "\n\n".join(funcs)
+    # The stages' timing travels in the source too (module constants of the metadata's names), so a
+    # program saved as a .py file and imported elsewhere keeps its end state at the last 15%.
+    timing = f"num_stages = 2\nstage_bounds = [0.0, {SETTLED}, 1.0]\n"
+    source = header + "\n" + timing + "\n" + HELPER + "\n\n" + "\n\n".join(funcs)
     meta = {
         "grasp_keypoint": int(grasp),
         # held through the motion; a placed object is let go at the end of it

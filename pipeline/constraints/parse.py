@@ -16,7 +16,7 @@ from pipeline.core.types import ConstraintProgram, ConstraintSpec
 
 REKEP_NAME = re.compile(r"^stage(\d+)_(subgoal|path)_constraint(\d+)$")
 STAGE_PREFIX = re.compile(r"^stage(\d+)_")
-CONSTANT_NAMES = ("num_stages", "grasp_keypoints", "release_keypoints", "grasp_keypoint")
+CONSTANT_NAMES = ("num_stages", "grasp_keypoints", "release_keypoints", "grasp_keypoint", "stage_bounds")
 
 
 def is_constraint_name(name: str) -> bool:
