@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from emboalign_viz.store.annotations import FAILURE_MODE_LABELS, FAILURE_MODES
+from emboalign_viz.store.annotations import FAILURE_MODE_LABELS
 from pipeline.core.config import PipelineConfig
 
 
@@ -20,7 +20,7 @@ from pipeline.core.config import PipelineConfig
 class FailureExample:
     """One trial that fails in one of the paper's failure modes, and what the user sees there."""
 
-    mode: str  # one of FAILURE_MODES
+    mode: str  # one of emboalign_viz.store.annotations.FAILURE_MODES
     task: str
     seed: int
     shows: str  # what to look at, in a sentence
@@ -81,4 +81,4 @@ def markdown_table() -> str:
     return "\n".join(lines)
 
 
-__all__ = ["EXAMPLES", "FAILURE_MODES", "FailureExample", "example", "markdown_table"]
+__all__ = ["EXAMPLES", "FailureExample", "example", "markdown_table"]

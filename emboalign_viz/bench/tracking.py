@@ -16,7 +16,7 @@ import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -24,6 +24,7 @@ import numpy as np
 from emboalign_viz.bench.tasks import seeds_text
 from emboalign_viz.bench.trials import trial_config
 from pipeline.core.config import TASKS
+from pipeline.core.types import DepthFit, Track3D
 from pipeline.constraints import spatial_cost
 from pipeline.graph import Trial
 from pipeline.selection import rollout_costs
@@ -119,8 +120,9 @@ def truth_cost(trial: Trial, i: int, true_xyz: np.ndarray) -> float:
     """Eq. 4 of the trial's program on rollout i's TRUE keypoint tracks (T, K, 3): what selection would
     say with perfect tracking and lifting. A clean rollout rejected here is the program's fault, a
     defect accepted here is one the program cannot see."""
-    lifted = trial.outputs["depth"].get(i)
-    oracle = replace(lifted, xyz=true_xyz, valid=np.ones(true_xyz.shape[:2], bool), fill=None)
+    # The cost reads only the keypoints; the depth fit is a placeholder (the truth needs none).
+    fit = DepthFit(1.0, 0.0, 0.0, 1.0, np.zeros((1, 1), np.float32), "depth")
+    oracle = Track3D(rollout=i, xyz=true_xyz, valid=np.ones(true_xyz.shape[:2], bool), depth_fit=fit, backend="truth")
     cost = rollout_costs(trial.sandbox, trial.program, [oracle], trial.outputs["keypoints"].instance_ids,
                          trial.scope_mask(), spatial_cost)[0]
     return float(cost.total)

@@ -155,6 +155,11 @@ def _on_table(p: _Picker, name: str, label: str) -> tuple[str, str]:
 Spec = tuple[str, str] | None  # (docstring, body) of one constraint; None: not written (too few keypoints)
 
 
+def _still_and_rigid(p: _Picker, still: tuple[str, str], moved: tuple[str, str]) -> list[Spec]:
+    """(object, label) `still` stays on the table standing; `moved` keeps its shape and stands as it is."""
+    return [_on_table(p, *still), _stands(p, *still), _shape(p, *moved), _stands(p, *moved)]
+
+
 def _stack(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     G, R = p.on("green_block"), p.on("red_block")
     GT, RT = p.top("green_block"), p.top("red_block")  # their top faces (the red top's height is where green lands)
@@ -237,12 +242,7 @@ def _place(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     bt = p.highest("bottle")
     r_bottle = 0.5 * p.dist(s1, s2, 2)
     r_clear = r_bottle + 0.5 * p.width("block") + 0.015
-    both = [
-        _on_table(p, "bottle", "water bottle"),
-        _stands(p, "bottle", "water bottle"),
-        _shape(p, "block", "block"),
-        _stands(p, "block", "block"),
-    ]
+    both = _still_and_rigid(p, ("bottle", "water bottle"), ("block", "block"))
     moving = [
         (f"The block keeps clear of the water bottle: at least {r_clear * 100:.1f} cm from its axis unless above its top.",
          f"    block = {_mean(B)}\n    axis = (keypoints[{s1}] + keypoints[{s2}]) / 2.0\n"
@@ -268,12 +268,7 @@ def _open_lid(p: _Picker) -> tuple[list[Spec], list[Spec], list[Spec], int]:
     cb, ct = p.lowest("container"), p.highest("container")
     r = 0.5 * p.dist(c1, c2, 2)
     rest = float(p.xyz[ll, 2] - p.xyz[ct, 2])  # the lid's bottom above the container's top keypoint
-    both = [
-        _on_table(p, "container", "container"),
-        _stands(p, "container", "container"),
-        _shape(p, "lid", "lid"),
-        _stands(p, "lid", "lid"),
-    ]
+    both = _still_and_rigid(p, ("container", "container"), ("lid", "lid"))
     moving = [
         (f"The lid never goes down into the container: while over it, its bottom never 4 mm below where it rests, "
          f"{rest * 100:.1f} cm above keypoint {ct}.",

@@ -206,15 +206,10 @@ def _first_closing_on_its_pair(order: np.ndarray, mid: np.ndarray, u: np.ndarray
     fingers close on all of it, so a pair whose span exceeds width[k] + `cfg.span_slack` would not
     be held as sampled. Candidates are checked in score order, `batch` at a time.
     """
-    down = np.array([0.0, 0.0, -1.0])
     for lo in range(0, len(order), batch):
         ks = order[lo:lo + batch]
-        x = u[ks]
-        z = down[None, :] - (x @ down)[:, None] * x  # the approach of `_grasp_frame`, batched
-        side = np.linalg.norm(z, axis=1) < 1e-6
-        z[side] = np.array([0.0, 1.0, 0.0])[None, :] - x[side, 1:2] * x[side]
-        z /= np.linalg.norm(z, axis=1, keepdims=True)
-        y = np.cross(z, x)
+        R = np.stack([_grasp_frame(x) for x in u[ks]])  # each candidate's frame, as the grasp will have it
+        x, y, z = R[:, :, 0], R[:, :, 1], R[:, :, 2]
         rel = seen[None, :, :] - mid[ks, None, :]  # (B, P, 3)
         a = np.einsum("bpk,bk->bp", rel, x)
         b = np.einsum("bpk,bk->bp", rel, y)

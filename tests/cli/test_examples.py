@@ -13,13 +13,11 @@ import numpy as np
 import pytest
 
 from emboalign_viz.app import launch
-from emboalign_viz.bench.tracking import rollout_errors
+from emboalign_viz.bench.tracking import rollout_errors, truth_cost
 from emboalign_viz.cli.main import main
-from emboalign_viz.examples import EXAMPLES, FAILURE_MODES, example, markdown_table
-from pipeline.constraints import spatial_cost
-from pipeline.core.types import DepthFit, Track3D
+from emboalign_viz.examples import EXAMPLES, example, markdown_table
+from emboalign_viz.store.annotations import FAILURE_MODES
 from pipeline.graph import Trial
-from pipeline.selection import rollout_costs
 from pipeline.sim import rendered_depth
 from pipeline.sim._truth import keypoint_tracks
 
@@ -94,10 +92,7 @@ def _true_cost(trial: Trial, i: int) -> float:
     """Eq. 4 of the trial's program on rollout i's true keypoint tracks."""
     xyz = keypoint_tracks(trial.world, trial.sim_private, i, trial.outputs["keypoints"],
                           rendered_depth(trial.world, trial.sim_private, i))
-    fit = DepthFit(1.0, 0.0, 0.0, 1.0, np.zeros((1, 1), np.float32), "depth")
-    track = Track3D(rollout=i, xyz=xyz, valid=np.ones(xyz.shape[:2], bool), depth_fit=fit, backend="truth")
-    return float(rollout_costs(trial.sandbox, trial.program, [track], trial.outputs["keypoints"].instance_ids,
-                               trial.scope_mask(), spatial_cost)[0].total)
+    return truth_cost(trial, i, xyz)
 
 
 @pytest.mark.slow
