@@ -24,8 +24,9 @@ import numpy as np
 from emboalign_viz.bench.tasks import seeds_text
 from emboalign_viz.bench.trials import trial_config
 from pipeline.core.config import TASKS
-from pipeline.core.types import DepthFit, Track3D
 from pipeline.constraints import spatial_cost
+from pipeline.core.types import Camera, DepthFit, Track3D
+from pipeline.depth.lifting import project
 from pipeline.graph import Trial
 from pipeline.selection import rollout_costs
 from pipeline.sim import rendered_depth
@@ -56,15 +57,11 @@ class RolloutErrors:
     truth_rejected: bool = False  # truth_cost > eps: the program itself rejects the rollout, whatever the tracking
 
 
-def project(K: np.ndarray, T_world_cam: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World points (..., 3) to OpenCV pixels (..., 2) and their camera z-depth (...)."""
-    R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
-    pc = (xyz - o) @ R  # R^T (p - o), row-wise
-    z = pc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * pc[..., 0] / z + K[0, 2]
-        v = K[1, 1] * pc[..., 1] / z + K[1, 2]
-    return np.stack([u, v], -1), z
+def project_tracks(camera: Camera, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (..., 3) to pixels (..., 2) and their camera z-depth (...) (`lifting.project`, any shape)."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    uv, z = project(xyz.reshape(-1, 3), camera)
+    return uv.reshape(xyz.shape[:-1] + (2,)), z.reshape(xyz.shape[:-1])
 
 
 def truth_visible(uv: np.ndarray, z: np.ndarray, object_visible: np.ndarray, depth: np.ndarray,
@@ -91,7 +88,7 @@ def rollout_errors(trial: Trial, i: int, task: str, seed: int) -> RolloutErrors:
     depth = rendered_depth(world, private, i)
     true_xyz = keypoint_tracks(world, private, i, kp, depth)  # (T, K, 3)
     cam = world.camera
-    true_uv, z = project(cam.K, cam.T_world_cam, true_xyz)
+    true_uv, z = project_tracks(cam, true_xyz)
     truth = private.rollouts[i]
     # A keypoint on something that is not an object (place-securely's painted mark) is on the static
     # table: only what covers it hides it.

@@ -91,8 +91,6 @@ def s_vis_from_latents(z_pred: np.ndarray, z_obs: np.ndarray) -> tuple[np.ndarra
     return per_anchor.mean(axis=1), per_anchor
 
 
-
-
 def patch_discrepancy(z_pred: np.ndarray | torch.Tensor, z_obs: np.ndarray | torch.Tensor,
                       top_k: int | None = None) -> np.ndarray:
     """Eq. 3 summand over patches: 1 - cos per patch, then the mean over all patches or over the `top_k` largest.

@@ -10,7 +10,8 @@ v_{s-C+1 .. s+M} is cut from the rollout;
   target mask per call, index tensors),
 - the targets are the encoder's output on the full clip at the target tokens, layer-normed as in
   V-JEPA training,
-- the anchor's discrepancy is the mean over target tokens of 1 - cos (`cosine_discrepancy`), and
+- the anchor's discrepancy is the mean over target tokens of 1 - cos (`eq3.patch_discrepancy`, as
+  the embedded backend's with top_k=None), and
   s_vis is the mean over anchors.
 
 Preprocessing is torch only (no torchvision): short side resized to int(crop * 256 / 224),
@@ -40,7 +41,7 @@ from pipeline.core.context import StageContext
 from pipeline.core.types import Plausibility, RolloutSet
 from pipeline.plausibility.embedded import EmbeddedPlausibility, EmbeddedPlausibilityConfig
 from pipeline.plausibility.latent_world import LatentWorldConfig, LatentWorldModel
-from pipeline.plausibility.eq3 import PlausibilityBackend, common_length, cosine_discrepancy
+from pipeline.plausibility.eq3 import PlausibilityBackend, common_length, patch_discrepancy
 from pipeline.plausibility.eq3 import anchor_indices as _anchor_indices
 
 DEFAULT_CHECKPOINT = "facebook/vjepa2-vitl-fpc64-256"
@@ -156,7 +157,7 @@ def anchor_discrepancy(z_pred: torch.Tensor, z_target: torch.Tensor, layernorm_t
     t = z_target.float()
     if layernorm_target:
         t = F.layer_norm(t, (t.shape[-1],))
-    return cosine_discrepancy(z_pred.float().cpu(), t.cpu()).mean(axis=1)
+    return patch_discrepancy(z_pred.float().cpu(), t.cpu())  # the mean over target tokens
 
 
 class VJEPA2Plausibility:

@@ -45,10 +45,10 @@ class RigidSupportConfig:
     min_points: int = 6  # fewer visible support points with depth than this: no fit in that frame
     ransac_px: float = 1.5  # reprojection error of a PnP inlier, pixels
     min_inlier_fraction: float = 0.6  # fewer rigid inliers than this among the visible points: no fit
-    agree_px: float = 0.75
+    agree_px: float = 0.75  # a keypoint's own track this close to its object's motion is kept
     neighbour_px: float = 6.0  # support points this close to a keypoint (frame 0) are its neighbourhood
     neighbour_seen_fraction: float = 0.34  # fewer of them seen than this: the keypoint is covered
-    extent_px: float = 4.0  # a keypoint this far outside the fit's inliers (image box) keeps its own track  # a keypoint's own track this close to its object's motion is kept
+    extent_px: float = 4.0  # a keypoint this far outside the fit's inliers (image box) keeps its own track
     chroma_tol: float = 0.07  # rg-chromaticity distance within which a pixel shows a point's frame-0 colour
     ransac_iterations: int = 60
     revive_inlier_fraction: float = 0.8  # dropped points are put back only after a fit this clear
@@ -305,7 +305,7 @@ class RigidSupportTracker(LucasKanadeTracker):
             sup = members[members >= Kq]
             d0 = np.linalg.norm(all_uv[0, ks][:, None, :] - all_uv[0, sup][None, :, :], axis=2)
             near = d0 <= cfg.neighbour_px
-            for t in np.flatnonzero(fit.ok[:, j])[1:] if fit.ok[0, j] else []:
+            for t in np.flatnonzero(fit.ok[1:, j]) + 1:  # frame 0 is the fit's reference
                 pred = _project(fit.X0[ks], fit.rvec[t, j], fit.tvec[t, j], fit.K)
                 agree = visible[t, ks] & (np.linalg.norm(uv[t, ks] - pred, axis=1) <= cfg.agree_px)
                 # The motion places a keypoint it interpolates, not one far outside the points that

@@ -14,7 +14,7 @@ from emboalign_viz.bench.tracking import (
     RolloutErrors,
     bench_tracking,
     format_bench_tracking,
-    project,
+    project_tracks,
     summarize,
     truth_visible,
 )
@@ -22,6 +22,7 @@ from emboalign_viz.cli.bench import parse_seeds, parse_tasks
 from emboalign_viz.cli.common import UsageError
 from emboalign_viz.cli.main import main
 from pipeline.core.config import TASKS, PipelineConfig
+from pipeline.core.types import Camera
 from pipeline.graph import Trial
 from pipeline.graph.ablation import VARIANTS
 from pipeline.sim import rendered_depth
@@ -66,7 +67,7 @@ def test_truth_visibility_rule():
     K = np.array([[100.0, 0, 5], [0, 100.0, 5], [0, 0, 1]])
     T = np.eye(4)  # camera at the origin looking down +z
     xyz = np.array([[[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0]]])  # (1, 4, 3)
-    uv, z = project(K, T, xyz)
+    uv, z = project_tracks(Camera(K=K, T_world_cam=T, width=10, height=10), xyz)
     assert np.allclose(uv[0, 0], [5, 5]) and np.allclose(z, 1.0)
     depth = np.full((1, 10, 10), 1.0, np.float32)
     depth[0, 5, 5] = 0.5  # something nearer covers the pixel of keypoints 0..2
@@ -148,7 +149,7 @@ def test_truth_visible_keypoints_land_on_their_own_rendered_mask():
     on_mask = total = hidden = 0
     for i, truth in enumerate(private.rollouts):
         depth = rendered_depth(world, private, i)
-        uv, z = project(world.camera.K, world.camera.T_world_cam, keypoint_tracks(world, private, i, kp, depth))
+        uv, z = project_tracks(world.camera, keypoint_tracks(world, private, i, kp, depth))
         shown = np.stack([truth.visible[world.index(n)] for n in kp.object_names], 1)
         vis = truth_visible(uv, z, shown, depth)
         hidden += int((shown & ~vis).sum())
