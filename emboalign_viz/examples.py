@@ -41,10 +41,9 @@ class FailureExample:
 
 EXAMPLES: tuple[FailureExample, ...] = (
     FailureExample(
-        "video-generation-quality", "open-lid", 200,
-        "the most plausible rollout that passes the constraints (0) has the lid sink into the container before it "
-        "comes off; s_vis ranks it first and the program's depth check misses it: the executed lid enters the "
-        "container by 9 mm"),
+        "video-generation-quality", "hammer", 205,
+        "the first rollout in s_vis order that passes the constraints (11) is an interpenetrating one, a defect of "
+        "the video that neither s_vis nor the program catches: executed, the hammer enters the table by 13 mm"),
     FailureExample(
         "vlm-keypoint-referring", "hammer", 2,
         "at half resolution the block has keypoints on its top only, so the program's \"lowest keypoint\" of the "
@@ -53,8 +52,9 @@ EXAMPLES: tuple[FailureExample, ...] = (
         {"width": 160, "height": 120}),
     FailureExample(
         "retargeting-failure", "stack", 206,
-        "a clean rollout (3) is accepted and tracked well (3D median 0.8 mm), but the rigid fit of the small "
-        "carried block, half covered by the gripper, tilts it: the executed green block enters the red one by 14 mm"),
+        "a clean rollout (14) is accepted and tracked well (3D median 1.4 mm), but the rigid fit of the small "
+        "carried block, half covered by the gripper, tilts it: the executed green block is tilted 50 degrees and "
+        "enters the red one by 17 mm"),
     FailureExample(
         "other", "place-securely", 200,
         "nothing is accepted: the tracker loses the carried block, so every clean rollout's end state misses the "

@@ -188,6 +188,9 @@ class Track2D:
     support_uv: np.ndarray | None = None  # (T, S, 2) float32 pixels
     support_visible: np.ndarray | None = None  # (T, S) bool: seen and moving with its object
     support_instance: np.ndarray | None = None  # (S,) int32 instance id of each support point
+    # The tracker's rigid motion of each support instance (sorted ids of support_instance, 0 left
+    # out), in the camera frame from frame 0, where it fitted one (nan elsewhere):
+    support_motion: np.ndarray | None = None  # (T, M, 4, 4) float32
 
 
 @dataclass(frozen=True)

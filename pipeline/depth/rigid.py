@@ -5,7 +5,10 @@ straddles the object's edge (the depth model blurs it into the table behind), an
 covers the carried object. A tracker that follows support points on each instance
 (`Track2D.support_*`, e.g. `pipeline.tracking.rigid`) gives many more pixels on the same object:
 lifted with the calibrated video depth they fix, frame by frame and from that frame's evidence only,
-the object's rigid motion (RANSAC over Kabsch fits of point triples, refined on the inliers). Each
+the object's rigid motion (RANSAC over Kabsch fits of point triples, refined on the inliers). Where
+the tracker reports its own fit of the object's motion (`Track2D.support_motion`, reasoned over
+occlusion in the image), that motion is carried instead, its range along the viewing ray, which
+the image fixes least, corrected by the depth of the support points seen on the object. Each
 keypoint of an object with a fit is then carried from its observed 3D position (`Keypoints.xyz`).
 It counts as seen where its track is visible and the depth at its pixel is not nearer than it by
 more than a margin (something covers it); otherwise it is occluded and still placed by its object.
@@ -35,6 +38,8 @@ class RigidLiftConfig:
     iterations: int = 40  # RANSAC triples
     cover_margin_m: float = 0.015  # depth this much nearer than a keypoint at its pixel covers it
     window: int = 3  # depth window of a support point
+    prefer_lifted_m: float = 0.015  # a 3D fit of the lifted points this close to the tracker's motion is kept
+    ray_agree_m: float = 0.016  # the width of the cluster of lifted depth offsets that corrects a tracked range
     seed: int = 0
 
 
@@ -113,7 +118,79 @@ def fit_rigid_motions(track2d: Track2D, depth_m: np.ndarray, obs_depth: np.ndarr
             frac[t, j] = float(inl.mean())
             if inl.sum() >= cfg.min_points and inl.mean() >= cfg.min_inlier_fraction:
                 transforms[t, j], ok[t, j] = Tm, True
+    motion = track2d.support_motion
+    if motion is not None and np.shape(motion) == (T, M, 4, 4):
+        _tracker_motions(np.asarray(motion, dtype=np.float64), suv, svis, sid, ids, X0, zt, camera, cfg,
+                         transforms, ok, frac)
     return RigidFits(instances=ids, transforms=transforms, ok=ok, inlier_fraction=frac)
+
+
+def _range_offset(dz: np.ndarray, cfg: RigidLiftConfig) -> tuple[float, float]:
+    """The depth offset of an object's surface from the lifted offsets `dz` of its support points,
+    and the fraction that agree with it (nan: no cluster).
+
+    The offsets form clusters (modes found by a median shift within `ray_agree_m` / 2): the
+    object's surface, whatever covers part of it (nearer), and the table behind its blurred edges
+    (farther). Of the clusters holding at least a quarter of the points, the one nearest the
+    tracker's own range (offset 0) is the surface: the median of all would be dragged by the
+    others, and neither the nearest nor the farthest cluster is the object every time."""
+    d = np.sort(dz[np.isfinite(dz)])
+    w = cfg.ray_agree_m / 2
+    need = max(4, int(np.ceil(0.25 * d.size)))
+    modes: list[float] = []
+    for c in d:
+        for _ in range(20):
+            nxt = float(np.median(d[np.abs(d - c) <= w]))
+            if abs(nxt - c) < 1e-5:
+                break
+            c = nxt
+        if (np.abs(d - c) <= w).sum() >= need and all(abs(c - m) > w / 2 for m in modes):
+            modes.append(c)
+    if not modes:
+        return float("nan"), 0.0
+    c = min(modes, key=abs)
+    win = d[np.abs(d - c) <= w]
+    return float(np.median(win)), float(win.size / d.size)
+
+
+def _tracker_motions(motion, suv, svis, sid, ids, X0, zt, camera: Camera, cfg: RigidLiftConfig,
+                     transforms, ok, frac) -> None:
+    """Where the tracker fitted an instance's motion (its own pixels and support points against
+    the observation's geometry, occlusion reasoned over in the image), that motion is the one
+    carried, in place of the fit of the lifted points, which an occluder's depth drags. The video
+    depth fixes what the image knows least: the object's range along its viewing ray, corrected by
+    the depth offset of the lifted support points that agree with it (`_range_offset`) where at
+    least `min_points` of them are seen. A fit of the lifted points within `prefer_lifted_m` of it
+    is kept instead. (Interpolating the offset over the frames where fewer are
+    seen was measured and made the demo's carried block worse: the image's range error jumps.)"""
+    T_wc = np.asarray(camera.T_world_cam, dtype=np.float64)
+    T_cw = np.linalg.inv(T_wc)
+    X0c = X0 @ T_cw[:3, :3].T + T_cw[:3, 3]
+    for t in range(1, motion.shape[0]):
+        for j, m in enumerate(ids):
+            Mc = motion[t, j]
+            if not np.isfinite(Mc).all():
+                continue
+            Mc = Mc.copy()
+            sel = np.flatnonzero((sid == m) & np.isfinite(X0c).all(axis=1) & svis[t] & np.isfinite(zt[t]))
+            if sel.size >= cfg.min_points:
+                P = X0c[sel] @ Mc[:3, :3].T + Mc[:3, 3]
+                shift, frac[t, j] = _range_offset(zt[t, sel] - P[:, 2], cfg)
+                if np.isfinite(shift):
+                    c = P.mean(axis=0)
+                    ray = c / np.linalg.norm(c)
+                    Mc[:3, 3] += ray * (shift / ray[2])
+            Tw = T_wc @ Mc @ T_cw
+            own = np.flatnonzero((sid == m) & np.isfinite(X0).all(axis=1))
+            if ok[t, j] and own.size:
+                # The lifted points' own fit, where it moves the object as the tracker does, is
+                # kept: it reads the depth of every point (an elongated object's tilt, which its
+                # pixels fix less well); where they part, an occluder dragged it.
+                A, B = X0[own] @ transforms[t, j, :3, :3].T + transforms[t, j, :3, 3], X0[own] @ Tw[:3, :3].T + Tw[:3, 3]
+                if np.linalg.norm(A - B, axis=1).max() <= cfg.prefer_lifted_m:
+                    continue
+            transforms[t, j] = Tw
+            ok[t, j] = True
 
 
 def carry_keypoints(track3d: Track3D, track2d: Track2D, fits: RigidFits, keypoints_xyz: np.ndarray,

@@ -31,7 +31,7 @@ from pipeline.core.config import PipelineConfig
 from pipeline.depth import EmbeddedDepth, EmbeddedDepthConfig
 from pipeline.grasp import AntipodalConfig, AntipodalGrasp
 from pipeline.plausibility import EmbeddedPlausibility, EmbeddedPlausibilityConfig, LatentWorldConfig, LatentWorldModel
-from pipeline.tracking import LKConfig, LucasKanadeTracker, RigidSupportTracker
+from pipeline.tracking import FORMER_TRACKER_NAME, LKConfig, LucasKanadeTracker, RigidSupportTracker, former_tracker
 
 # The backends of each stage with a choice, by name (the flag's value up to the first ":").
 STAGE_BACKENDS: dict[str, dict[str, str]] = {
@@ -162,7 +162,8 @@ def _former_plausibility(config: PipelineConfig) -> Any:
 # gives what it gave), while a new trial gets today's.
 FORMER_EMBEDDED: dict[str, dict[str, Callable[[PipelineConfig], Any]]] = {
     "plausibility": {EmbeddedPlausibility.name: _former_plausibility},
-    "tracking": {LucasKanadeTracker.name: lambda config: LucasKanadeTracker(LKConfig())},
+    "tracking": {LucasKanadeTracker.name: lambda config: LucasKanadeTracker(LKConfig()),
+                 FORMER_TRACKER_NAME: lambda config: former_tracker()},
 }
 
 

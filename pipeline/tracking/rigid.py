@@ -19,9 +19,14 @@ come from the observation's depth, and a RANSAC PnP maps them onto their pixels 
 - Where the fit fails (too few points, or too few of them move rigidly: a deforming object, a
   vanished one) nothing is imposed: the keypoints keep their own LK tracks. A jump the pixels show
   (a teleport) is found by the LK tracker's appearance search and fitted in that frame.
+- The object's own pixels check every fit (`photometric.py`): the last pose is kept, and the fit
+  refused, while the object's pixels there show no table uncovered and the fit explains clearly
+  little more of them (support points sliding with an occluder over a still object fit a motion
+  it never made); a fit that turns the object or changes its range more than it can have in the
+  frames since the last fit is refused (a cube's quarter turn; the range PnP knows least).
 
-The support tracks travel with the keypoints' tracks (`Track2D.support_*`) so that lifting can fit
-the same motion in 3D.
+The support tracks and the fitted motions travel with the keypoints' tracks (`Track2D.support_*`):
+lifting carries the keypoints by the same motion in 3D, its range corrected by the video depth.
 """
 
 from __future__ import annotations
@@ -34,6 +39,9 @@ import numpy as np
 from pipeline.core.context import StageContext
 from pipeline.core.types import Observation, Rollout, Track2D
 from pipeline.tracking.embedded import LKConfig, LucasKanadeTracker, _chroma, _neighbourhood_chroma, lk_step
+from pipeline.tracking.photometric import (Frame, PhotometricConfig, matched_fraction, object_model, revealed_fraction,
+                                           truncated_cost)
+from pipeline.tracking.photometric import project_points as _project
 
 
 @dataclass(frozen=True)
@@ -56,6 +64,18 @@ class RigidSupportConfig:
         win=9, levels=2, fine_levels=None, max_patch_error=40.0, fb_threshold_px=1.0))  # frame 0 -> t
     anchor_search_px: float = 12.0  # an anchored measurement this far from the prediction is refused
     grey_weight: float = 0.5  # weight of the grey levels beside the chromaticity in the image LK runs on
+    photometric: PhotometricConfig | None = field(default_factory=PhotometricConfig)  # the dense check (None: off)
+    report_motion: bool = True  # the fitted motions travel with the tracks (`Track2D.support_motion`)
+    min_matched: float = 0.15  # a pose under which fewer of the object's pixels match is no fit
+    hold_margin: float = 0.15  # the last pose is kept unless the fit leaves this much less of the object's
+    # colours unexplained (mean capped residual, 0..255): a flat, even surface is explained by many poses
+    hold_max_revealed: float = 0.15  # without a fit, the last pose is kept only where fewer of the object's
+    # pixels there show what stood around it at frame 0 (the table it uncovered by moving)
+    range_step_m: float = 0.05  # a fit whose object range changed more than this per frame since the last fit ...
+    range_cap_m: float = 0.2  # ... or more than this in all is refused (its pixels cannot fix the range)
+    turn_step_deg: float = 25.0  # a fit that turned the object more than this per frame since the last fit ...
+    turn_cap_deg: float = 60.0  # ... or more than this in all is refused: a cube's faces map onto each
+    # other by a quarter turn, so points sliding over a covered cube fit one as well as no motion
 
 
 def _camera_points(uv: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -63,17 +83,6 @@ def _camera_points(uv: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
     y = (uv[:, 1] - K[1, 2]) / K[1, 1]
     x = (uv[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
     return np.stack([x * z, y * z, z], axis=1)
-
-
-def _project(X: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Camera-frame points (N, 3) moved by (rvec, tvec) to pixels (N, 2); nan behind the camera."""
-    R, _ = cv2.Rodrigues(rvec)
-    P = X @ R.T + tvec.reshape(1, 3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        h = P @ K.T
-        uv = h[:, :2] / h[:, 2:3]
-    uv[P[:, 2] <= 1e-6] = np.nan
-    return uv
 
 
 def instance_depth(depth: np.ndarray, mask: np.ndarray, uv: np.ndarray, ids: np.ndarray, r: int = 1) -> np.ndarray:
@@ -135,6 +144,24 @@ class _Fit:
         self.ok[0] = True
         self.inlier = np.zeros((T, groups.size), dtype=bool)
         self.inlier[0] = np.isfinite(self.X0).all(axis=1)
+        self.models: dict[int, object] | None = None
+        self._masks = np.asarray(observation.instance_masks)
+        self._depth = np.asarray(observation.depth)
+
+    def motions(self, ids: np.ndarray) -> np.ndarray:
+        """(T, len(ids), 4, 4) float32 camera-frame motion of the instances `ids` from frame 0; nan
+        where no fit."""
+        T = self.ok.shape[0]
+        out = np.full((T, len(ids), 4, 4), np.nan, dtype=np.float32)
+        for k, m in enumerate(ids):
+            if int(m) not in self.instances:
+                continue
+            j = self.instances.index(int(m))
+            for t in np.flatnonzero(self.ok[:, j]):
+                R, _ = cv2.Rodrigues(self.rvec[t, j])
+                out[t, k] = np.eye(4)
+                out[t, k, :3, :3], out[t, k, :3, 3] = R, self.tvec[t, j]
+        return out
 
     def predict(self, t: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Instance j's pose at frame t by constant velocity from its last two fitted frames."""
@@ -176,23 +203,37 @@ class _Fit:
     def __call__(self, t, frame, images, uv, visible, fb_error) -> None:
         """Fit every instance's motion at frame t; drop the points it rejects, revive those it sees again."""
         cfg = self.cfg
+        dense = None
+        if cfg.photometric is not None:
+            if self.models is None:
+                self.models = {m: object_model(images[0], self._masks == m, self._depth, self.K,
+                                               cfg.photometric.max_pixels, others=(self._masks != 0) & (self._masks != m),
+                                               ring_px=cfg.photometric.ring_px)
+                               for m in self.instances}
+            dense = Frame(images[t])
         for j, m in enumerate(self.instances):
             idx = self.members[m]
             if cfg.anchor_lk is not None:
                 self._anchor(t, j, idx, images, uv, visible, fb_error)
             sel = idx[visible[t, idx]]
-            if sel.size < cfg.min_points:
+            pnp = None
+            if sel.size >= cfg.min_points:
+                fit = self._solve(t, j, self.X0[sel], uv[t, sel])
+                if fit is not None:
+                    err = np.linalg.norm(_project(self.X0[idx], *fit, self.K) - uv[t, idx], axis=1)
+                    n_in = int((visible[t, idx] & (err <= cfg.ransac_px)).sum())
+                    if n_in >= max(cfg.min_points, cfg.min_inlier_fraction * sel.size):
+                        pnp = fit
+            model = None if dense is None else self.models.get(m)
+            pose, score = (pnp, np.nan) if model is None else self._choose(t, j, model, dense, pnp)
+            if pose is None:
                 continue
-            fit = self._solve(t, j, self.X0[sel], uv[t, sel])
-            if fit is None:
-                continue
-            rvec, tvec = fit
+            rvec, tvec = pose
+            self.rvec[t, j], self.tvec[t, j], self.ok[t, j] = np.reshape(rvec, 3), np.reshape(tvec, 3), True
             pred = _project(self.X0[idx], rvec, tvec, self.K)
             err = np.linalg.norm(pred - uv[t, idx], axis=1)
-            inl = visible[t, idx] & (err <= cfg.ransac_px)
-            if inl.sum() < max(cfg.min_points, cfg.min_inlier_fraction * sel.size):
-                continue
-            self.rvec[t, j], self.tvec[t, j], self.ok[t, j] = rvec.reshape(3), tvec.reshape(3), True
+            tol = cfg.ransac_px if pose is pnp else 2.0 * cfg.ransac_px
+            inl = visible[t, idx] & (err <= tol)
             # A visible point off its object's motion is not on its object any more (it slid onto
             # the gripper, or LK followed the occluder): it is dropped.
             off = idx[visible[t, idx] & ~inl]
@@ -201,13 +242,57 @@ class _Fit:
             # A dropped point comes back where the motion puts it once its own colour shows there
             # (only after a clear fit: a wrong one must not recruit points to itself).
             back = idx[~visible[t, idx]]
-            if back.size and inl.sum() >= cfg.revive_inlier_fraction * sel.size:
+            clear = (sel.size >= cfg.min_points and inl.sum() >= cfg.revive_inlier_fraction * sel.size) or (
+                np.isfinite(score) and score >= cfg.revive_inlier_fraction)
+            if back.size and clear:
                 pb = pred[np.searchsorted(idx, back)]
                 seen = _shows(frame, pb, self.ref[back], cfg.chroma_tol)
                 uv[t, back[seen]] = pb[seen]
                 visible[t, back[seen]] = True
                 fb_error[t, back[seen]] = 0.0
             self.inlier[t, idx] = visible[t, idx]
+
+    def _choose(self, t: int, j: int, model, dense: Frame, pnp):
+        """The pose the object's own pixels explain best, and its matched fraction (None: none passes).
+
+        The support points' PnP fit, where there is one, it is a plausible step (`_plausible_step`)
+        and it explains the object's colours clearly better than the last pose (`hold_margin`);
+        else the last pose (a still object stays still), without a fit only while the object's
+        pixels there do not show the table it uncovered (`hold_max_revealed`). Fewer than
+        `min_matched` of them explained: no fit."""
+        cfg, pc = self.cfg, self.cfg.photometric
+        prev = np.flatnonzero(self.ok[:t, j])
+        a = prev[-1]
+        hold = (self.rvec[a, j].copy(), self.tvec[a, j].copy())
+        s_hold = matched_fraction(model, dense, *hold, self.K, pc.match_tol)
+        if pnp is not None and self._plausible_step(j, hold, pnp, t - a):
+            cost_hold = truncated_cost(model, dense, *hold, self.K, pc.match_tol)
+            cost_pnp = truncated_cost(model, dense, *pnp, self.K, pc.match_tol)
+            if cost_pnp < cost_hold - cfg.hold_margin:
+                best, s_best = pnp, matched_fraction(model, dense, *pnp, self.K, pc.match_tol)
+            else:
+                best, s_best = hold, s_hold
+        elif revealed_fraction(model, dense, *hold, self.K, pc.match_tol) < cfg.hold_max_revealed:
+            best, s_best = hold, s_hold
+        else:
+            best, s_best = None, -1.0
+        if s_best < cfg.min_matched:
+            return None, s_best
+        return best, s_best
+
+    def _plausible_step(self, j: int, hold, pose, gap: int) -> bool:
+        """Whether `pose` is a motion the object can have made in `gap` frames since `hold`: it turned
+        at most `turn_step_deg` per frame (and `turn_cap_deg` in all) and its range changed at most
+        `range_step_m` per frame (and `range_cap_m`): what its pixels cannot tell apart."""
+        cfg = self.cfg
+        c = np.nanmean(self.X0[self.members[self.instances[j]]], axis=0)
+        R_hold = cv2.Rodrigues(np.reshape(hold[0], 3).astype(np.float64))[0]
+        R_new = cv2.Rodrigues(np.reshape(pose[0], 3).astype(np.float64))[0]
+        r_hold = np.linalg.norm(R_hold @ c + np.reshape(hold[1], 3))
+        r_new = np.linalg.norm(R_new @ c + np.reshape(pose[1], 3))
+        turn = np.degrees(np.arccos(np.clip((np.trace(R_new @ R_hold.T) - 1) / 2, -1.0, 1.0)))
+        return bool(abs(r_new - r_hold) <= min(cfg.range_step_m * gap, cfg.range_cap_m)
+                    and turn <= min(cfg.turn_step_deg * gap, cfg.turn_cap_deg))
 
     def _solve(self, t: int, j: int, X: np.ndarray, uv: np.ndarray):
         """RANSAC PnP from the last pose (and from scratch when that fails), refined on the inliers."""
@@ -243,7 +328,7 @@ class RigidSupportTracker(LucasKanadeTracker):
     """Embedded tracker: OpenCV LK on rigid support points, each object's motion fitted per frame by
     RANSAC PnP on the observation's depth (not CoTracker3). See the module docstring."""
 
-    name = "embedded:opencv-lk+rigid-support-pnp"
+    name = "embedded:opencv-lk+rigid-support-pnp+dense-check"
 
     def __init__(self, config: RigidSupportConfig = RigidSupportConfig()):
         super().__init__(config.lk)
@@ -288,7 +373,9 @@ class RigidSupportTracker(LucasKanadeTracker):
                        support_uv=uv[:, support].astype(np.float32),
                        support_visible=(visible[:, support] & fit.inlier[:, support]) if fit is not None
                        else visible[:, support].copy(),
-                       support_instance=groups[support].astype(np.int32))
+                       support_instance=groups[support].astype(np.int32),
+                       support_motion=fit.motions(np.unique(groups[support][groups[support] != 0]))
+                       if fit is not None and self.rigid.report_motion else None)
 
     def _place_keypoints(self, fit: _Fit, frames: np.ndarray, uv: np.ndarray, visible: np.ndarray,
                          fb: np.ndarray, all_uv: np.ndarray) -> None:
@@ -311,8 +398,11 @@ class RigidSupportTracker(LucasKanadeTracker):
                 # The motion places a keypoint it interpolates, not one far outside the points that
                 # fixed it (a rotation fitted on a small patch is poorly known away from it).
                 inl = all_uv[t, members[fit.inlier[t, members]]]
-                lo, hi = inl.min(axis=0) - cfg.extent_px, inl.max(axis=0) + cfg.extent_px
-                inside = ((pred >= lo) & (pred <= hi)).all(axis=1)
+                if inl.shape[0] >= 3:
+                    lo, hi = inl.min(axis=0) - cfg.extent_px, inl.max(axis=0) + cfg.extent_px
+                    inside = ((pred >= lo) & (pred <= hi)).all(axis=1)
+                else:  # fitted on the object's own pixels (the dense check), not on its points
+                    inside = np.ones(ks.size, dtype=bool)
                 agree |= ~inside & visible[t, ks]
                 move = ks[~agree]
                 if move.size:
@@ -326,3 +416,14 @@ class RigidSupportTracker(LucasKanadeTracker):
                 hidden = ks[(n_near >= 3) & (seen_near < cfg.neighbour_seen_fraction * n_near)]
                 visible[t, hidden] = False
                 fb[t, hidden] = np.nan
+
+
+FORMER_NAME = "embedded:opencv-lk+rigid-support-pnp"
+
+
+def former_tracker() -> RigidSupportTracker:
+    """The embedded tracker as it was before the dense check: the PnP fit alone, and no motions
+    reported (lifting then fits each object in 3D). A session tracked with it keeps it."""
+    tracker = RigidSupportTracker(RigidSupportConfig(photometric=None, report_motion=False))
+    tracker.name = FORMER_NAME
+    return tracker

@@ -17,6 +17,7 @@ from emboalign_viz.bench.tracking import rollout_errors, truth_cost
 from emboalign_viz.cli.main import main
 from emboalign_viz.examples import EXAMPLES, example, markdown_table
 from emboalign_viz.store.annotations import FAILURE_MODES
+from pipeline.core.config import PipelineConfig
 from pipeline.graph import Trial
 from pipeline.sim import rendered_depth
 from pipeline.sim._truth import keypoint_tracks
@@ -101,3 +102,15 @@ def test_each_example_shows_its_failure_mode(ex):
     with Trial(ex.config()) as trial:
         trial.run_all()
         assert _shows(ex, trial)
+
+
+@pytest.mark.slow
+def test_the_demo_trial_succeeds():
+    # What `emboalign-viz demo` and `run --task stack --seed 0` show first: a clean rollout is
+    # accepted and the executed stack succeeds (issue 10 item 7).
+    with Trial(PipelineConfig(task="stack", seed=0)) as trial:
+        trial.run_all()
+        acc = trial.accepted_rollout()
+        assert acc is not None and trial.sim_private.labels[acc] == "clean"
+        verdict = trial.outputs["execute"].verdict
+        assert verdict.success, verdict.reason

@@ -21,17 +21,24 @@ def _rot(axis: str, a: float) -> np.ndarray:
     return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
 
 
+CENTRE = np.array([0.3, -0.66, 0.15])  # in the middle of the image, 0.9 m from the camera
+
+
+def _motion(t: int) -> tuple[np.ndarray, np.ndarray]:
+    """The box's rotation and offset at frame t (about CENTRE)."""
+    return _rot("z", 0.03 * t) @ _rot("x", 0.05 * t), np.array([0.004, 0.002, 0.003]) * t
+
+
 def _scene(seed: int = 0, noise: float = 0.0, scale_per_frame: float = 0.0):
     """A box's top face turning, tilting and moving: support points, keypoints, depth."""
     cam = S.camera()
     rng = np.random.default_rng(seed)
-    centre = np.array([0.3, -0.66, 0.15])  # in the middle of the image, 0.9 m from the camera
+    centre = CENTRE
     sup0 = centre + np.column_stack([rng.uniform(-0.04, 0.04, 40), rng.uniform(-0.04, 0.04, 40), np.zeros(40)])
     kp0 = centre + np.array([[-0.03, -0.03, 0], [0.03, -0.025, 0], [0.0, 0.035, 0], [0.01, 0.0, 0]])
     sup, kps = [], []
     for t in range(T):
-        R = _rot("z", 0.03 * t) @ _rot("x", 0.05 * t)
-        off = np.array([0.004, 0.002, 0.003]) * t
+        R, off = _motion(t)
         s = 1.0 + scale_per_frame * t
         sup.append((sup0 - centre) * s @ R.T + centre + off)
         kps.append((kp0 - centre) @ R.T + centre + off)
@@ -134,3 +141,88 @@ def test_a_keypoint_carried_while_covered_is_held_not_vanished_when_its_object_i
     assert (out.fill[6:, 0] == HELD).all()
     np.testing.assert_allclose(out.xyz[6:, 0], np.repeat(truth[5:6, 0], T - 6, axis=0), atol=1e-3)
     assert (out.fill[6:, 1:] == VANISHED).all()  # seen until the object went: the table shows through
+
+
+def _camera_motions(cam, range_error_m: float = 0.0) -> np.ndarray:
+    """(T, 1, 4, 4) the box's motion in the camera frame, as a tracker reports it; its range along
+    the viewing ray of the box's centre off by `range_error_m` from frame 1 on."""
+    T_wc = np.asarray(cam.T_world_cam, dtype=np.float64)
+    T_cw = np.linalg.inv(T_wc)
+    out = np.zeros((T, 1, 4, 4))
+    for t in range(T):
+        R, off = _motion(t)
+        Tw = np.eye(4)
+        Tw[:3, :3], Tw[:3, 3] = R, CENTRE + off - R @ CENTRE
+        Mc = T_cw @ Tw @ T_wc
+        if t:
+            c = T_cw[:3, :3] @ (CENTRE + off) + T_cw[:3, 3]
+            Mc[:3, 3] += range_error_m * c / np.linalg.norm(c)
+        out[t, 0] = Mc
+    return out
+
+
+def _with_motion(track2d: Track2D, motion: np.ndarray, support_visible=None) -> Track2D:
+    return Track2D(rollout=0, uv=track2d.uv, visible=track2d.visible, fb_error=track2d.fb_error, backend="test",
+                   support_uv=track2d.support_uv,
+                   support_visible=track2d.support_visible if support_visible is None else support_visible,
+                   support_instance=track2d.support_instance, support_motion=motion.astype(np.float32))
+
+
+def test_the_trackers_motion_is_carried_with_its_range_corrected_by_the_video_depth():
+    cam, depth, masks, track2d, kp0, truth = _scene()
+    wrong = _with_motion(track2d, _camera_motions(cam, range_error_m=0.03))
+    T_cw = np.linalg.inv(cam.T_world_cam)
+    M = _camera_motions(cam, range_error_m=0.03)[:, 0]
+    kp_c = kp0 @ T_cw[:3, :3].T + T_cw[:3, 3]
+    uncorrected = np.einsum("tij,kj->tki", M[:, :3, :3], kp_c) + M[:, None, :3, 3]
+    truth_c = truth @ T_cw[:3, :3].T + T_cw[:3, 3]
+    assert np.linalg.norm(uncorrected - truth_c, axis=2)[1:].min() > 0.025  # the tracker's range is 3 cm off
+    out = _lift_rigid(cam, depth, masks, wrong, kp0)
+    err = np.linalg.norm(out.xyz - truth, axis=2)
+    assert err.max() < 3e-3, err.max()  # the support points' depth puts it back
+    # Where half the support points are covered by something 5 cm nearer (a gripper over the box),
+    # the range comes from the farthest cluster of the seen ones, not from their median.
+    covered = depth.copy()
+    for t in range(1, T):
+        for u, v in np.rint(track2d.support_uv[t, :20]).astype(int):
+            covered[t, v - 1:v + 2, u - 1:u + 2] = depth[t, v - 1:v + 2, u - 1:u + 2] - 0.05
+    out = _lift_rigid(cam, covered, masks, wrong, kp0)
+    assert np.linalg.norm(out.xyz - truth, axis=2)[:, :3].max() < 3e-3
+
+
+def test_the_trackers_motion_carries_an_object_whose_support_is_lost_in_depth():
+    # Frames 6..: only 3 support points are seen (fewer than a 3D fit needs): the tracker's motion
+    # (exact here) still carries every keypoint.
+    cam, depth, masks, track2d, kp0, truth = _scene()
+    sv = np.array(track2d.support_visible, copy=True)
+    sv[6:, 3:] = False
+    fits = fit_rigid_motions(_with_motion(track2d, _camera_motions(cam), sv), depth, depth[0], masks, cam)
+    assert fits.ok.all()
+    out = _lift_rigid(cam, depth, masks, _with_motion(track2d, _camera_motions(cam), sv), kp0)
+    assert np.linalg.norm(out.xyz - truth, axis=2).max() < 1e-3
+    # Without the tracker's motion there is no fit from frame 6 on.
+    none = np.full((T, 1, 4, 4), np.nan)
+    assert not fit_rigid_motions(_with_motion(track2d, none, sv), depth, depth[0], masks, cam).ok[6:].any()
+
+
+def test_the_range_offset_is_the_objects_own_cluster():
+    from pipeline.depth.rigid import RigidLiftConfig, _range_offset
+
+    cfg = RigidLiftConfig()
+    rng = np.random.default_rng(4)
+    # Depth noise alone over a still object the tracker holds exactly does not move it.
+    offsets = [_range_offset(rng.normal(0.0, 0.003, 40), cfg)[0] for _ in range(200)]
+    assert abs(np.mean(offsets)) < 0.0005 and np.abs(offsets).max() < 0.002
+    # The table behind the object's blurred edges (30 % of the points, 2.5 cm farther) does not
+    # push a still object into the table.
+    dz = np.concatenate([rng.normal(0.0, 0.002, 28), rng.normal(0.025, 0.002, 12)])
+    shift, frac = _range_offset(dz, cfg)
+    assert abs(shift) < 0.0015 and 0.65 <= frac <= 0.75, (shift, frac)
+    # An occluder 5 cm nearer over 60 % of the points: the object's own 40 % fix its range 1 cm back.
+    dz = np.concatenate([rng.normal(-0.05, 0.003, 24), rng.normal(0.01, 0.003, 16)])
+    shift, frac = _range_offset(dz, cfg)
+    assert abs(shift - 0.01) < 0.0025 and 0.35 <= frac <= 0.45, (shift, frac)
+    # The tracker's range 4 cm off, every point agreeing: corrected by all of it.
+    shift, frac = _range_offset(rng.normal(-0.04, 0.002, 30), cfg)
+    assert abs(shift + 0.04) < 0.001 and frac == 1.0
+    assert np.isnan(_range_offset(np.linspace(-0.2, 0.2, 12), cfg)[0])  # no cluster: no correction

@@ -46,7 +46,26 @@ def _track(frames: np.ndarray, tracker=None):
 
 def test_is_the_embedded_backend_and_says_what_it_is():
     assert BACKENDS["embedded"] == "pipeline.tracking.rigid:RigidSupportTracker"
-    assert RigidSupportTracker.name == "embedded:opencv-lk+rigid-support-pnp"
+    assert RigidSupportTracker.name == "embedded:opencv-lk+rigid-support-pnp+dense-check"
+
+
+def test_a_session_tracked_before_the_dense_check_keeps_its_tracker():
+    from pipeline.core.config import PipelineConfig
+    from pipeline.graph import Trial
+    from pipeline.graph.backends import restore_former_embedded
+    from pipeline.tracking import FORMER_TRACKER_NAME
+
+    with Trial(PipelineConfig(task="stack", seed=0)) as trial:
+        assert trial.backends.tracker.name == RigidSupportTracker.name
+        assert restore_former_embedded(trial, {"tracking": FORMER_TRACKER_NAME}) == ["tracking"]
+        old = trial.backends.tracker
+    assert old.name == FORMER_TRACKER_NAME == "embedded:opencv-lk+rigid-support-pnp"
+    assert old.rigid.photometric is None and not old.rigid.report_motion
+    path = S.smooth_path(T, velocity=(1.6, 0.7))
+    tr = _track(_frames(path), old)
+    assert tr.backend == FORMER_TRACKER_NAME and tr.support_motion is None and tr.support_uv is not None
+    new = _track(_frames(path))
+    assert new.support_motion is not None and new.support_motion.shape == (T, 1, 4, 4)
 
 
 def test_keypoints_follow_known_motion_and_carry_support_tracks():
