@@ -19,11 +19,12 @@ come from the observation's depth, and a RANSAC PnP maps them onto their pixels 
 - Where the fit fails (too few points, or too few of them move rigidly: a deforming object, a
   vanished one) nothing is imposed: the keypoints keep their own LK tracks. A jump the pixels show
   (a teleport) is found by the LK tracker's appearance search and fitted in that frame.
-- The object's own pixels check every fit (`photometric.py`): the last pose is kept, and the fit
-  refused, while the object's pixels there show no table uncovered and the fit explains clearly
-  little more of them (support points sliding with an occluder over a still object fit a motion
-  it never made); a fit that turns the object or changes its range more than it can have in the
-  frames since the last fit is refused (a cube's quarter turn; the range PnP knows least).
+- The object's own pixels check every fit (`photometric.py`). A fit that turns the object or
+  changes its range more than it can have in the frames since the last fit is refused (a cube's
+  quarter turn; the range PnP knows least). A fit is taken only where it explains the object's
+  colours clearly better than the last pose; else the last pose is kept (support points sliding
+  with an occluder over a still object fit a motion it never made), and, with no fit at all, only
+  while the object's pixels there do not show the table it uncovered by moving.
 
 The support tracks and the fitted motions travel with the keypoints' tracks (`Track2D.support_*`):
 lifting carries the keypoints by the same motion in 3D, its range corrected by the video depth.
