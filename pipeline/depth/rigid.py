@@ -120,8 +120,7 @@ def fit_rigid_motions(track2d: Track2D, depth_m: np.ndarray, obs_depth: np.ndarr
                 transforms[t, j], ok[t, j] = Tm, True
     motion = track2d.support_motion
     if motion is not None and np.shape(motion) == (T, M, 4, 4):
-        _tracker_motions(np.asarray(motion, dtype=np.float64), suv, svis, sid, ids, X0, zt, camera, cfg,
-                         transforms, ok, frac)
+        _tracker_motions(np.asarray(motion, dtype=np.float64), svis, sid, ids, X0, zt, camera, cfg, transforms, ok)
     return RigidFits(instances=ids, transforms=transforms, ok=ok, inlier_fraction=frac)
 
 
@@ -153,8 +152,7 @@ def _range_offset(dz: np.ndarray, cfg: RigidLiftConfig) -> tuple[float, float]:
     return float(np.median(win)), float(win.size / d.size)
 
 
-def _tracker_motions(motion, suv, svis, sid, ids, X0, zt, camera: Camera, cfg: RigidLiftConfig,
-                     transforms, ok, frac) -> None:
+def _tracker_motions(motion, svis, sid, ids, X0, zt, camera: Camera, cfg: RigidLiftConfig, transforms, ok) -> None:
     """Where the tracker fitted an instance's motion (its own pixels and support points against
     the observation's geometry, occlusion reasoned over in the image), that motion is the one
     carried, in place of the fit of the lifted points, which an occluder's depth drags. The video
@@ -166,27 +164,28 @@ def _tracker_motions(motion, suv, svis, sid, ids, X0, zt, camera: Camera, cfg: R
     T_wc = np.asarray(camera.T_world_cam, dtype=np.float64)
     T_cw = np.linalg.inv(T_wc)
     X0c = X0 @ T_cw[:3, :3].T + T_cw[:3, 3]
+    own = [np.flatnonzero((sid == m) & np.isfinite(X0).all(axis=1)) for m in ids]
     for t in range(1, motion.shape[0]):
-        for j, m in enumerate(ids):
+        for j in range(len(ids)):
             Mc = motion[t, j]
             if not np.isfinite(Mc).all():
                 continue
             Mc = Mc.copy()
-            sel = np.flatnonzero((sid == m) & np.isfinite(X0c).all(axis=1) & svis[t] & np.isfinite(zt[t]))
+            sel = own[j][svis[t, own[j]] & np.isfinite(zt[t, own[j]])]
             if sel.size >= cfg.min_points:
                 P = X0c[sel] @ Mc[:3, :3].T + Mc[:3, 3]
-                shift, frac[t, j] = _range_offset(zt[t, sel] - P[:, 2], cfg)
+                shift, _ = _range_offset(zt[t, sel] - P[:, 2], cfg)
                 if np.isfinite(shift):
                     c = P.mean(axis=0)
                     ray = c / np.linalg.norm(c)
                     Mc[:3, 3] += ray * (shift / ray[2])
             Tw = T_wc @ Mc @ T_cw
-            own = np.flatnonzero((sid == m) & np.isfinite(X0).all(axis=1))
-            if ok[t, j] and own.size:
+            if ok[t, j] and own[j].size:
                 # The lifted points' own fit, where it moves the object as the tracker does, is
                 # kept: it reads the depth of every point (an elongated object's tilt, which its
                 # pixels fix less well); where they part, an occluder dragged it.
-                A, B = X0[own] @ transforms[t, j, :3, :3].T + transforms[t, j, :3, 3], X0[own] @ Tw[:3, :3].T + Tw[:3, 3]
+                P0 = X0[own[j]]
+                A, B = P0 @ transforms[t, j, :3, :3].T + transforms[t, j, :3, 3], P0 @ Tw[:3, :3].T + Tw[:3, 3]
                 if np.linalg.norm(A - B, axis=1).max() <= cfg.prefer_lifted_m:
                     continue
             transforms[t, j] = Tw

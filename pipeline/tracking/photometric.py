@@ -3,8 +3,8 @@
 Every pixel of an instance's frame-0 mask with a valid observation depth is a 3D point in the
 camera frame with a colour. A pose hypothesis (rvec, tvec: camera-frame motion from frame 0) puts
 those points at pixels of frame t, where each one shows one of three things:
-- its own frame-0 colour (`matched_fraction`): the hypothesis explains it;
-- what stood around the object at frame 0, the table (`revealed_fraction`): the object has left
+- its own frame-0 colour (`PoseCheck.matched`): the hypothesis explains it;
+- what stood around the object at frame 0, the table (`PoseCheck.revealed`): the object has left
   that place, since what it uncovers by moving is what it stood on;
 - something else: an occluder (the gripper, another object put on it).
 
@@ -110,42 +110,37 @@ def project_points(X: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K: np.ndar
     return uv
 
 
-class Frame:
-    """One frame's LK image as float32 (H, W, C), converted once for every instance."""
+@dataclass(frozen=True)
+class PoseCheck:
+    """What an object's pixels say about one pose (fractions of the model's pixels; colours 0..255)."""
 
-    def __init__(self, image: np.ndarray):
-        img = np.asarray(image, dtype=np.float32)
-        self.sharp = img[..., None] if img.ndim == 2 else img
+    matched: float  # show their own frame-0 colour, within the tolerance
+    cost: float  # mean colour residual, each capped at the tolerance (outside the image: the tolerance)
+    revealed: float  # show what stood around the object at frame 0 instead (nan unless asked for)
 
 
-def matched_fraction(model: ObjectModel, frame: Frame, rvec, tvec, K: np.ndarray, tol: float) -> float:
-    """The fraction of the model's pixels whose colour at frame t, under the pose, is within `tol`."""
+def check_pose(model: ObjectModel, image: np.ndarray, rvec, tvec, K: np.ndarray, tol: float,
+               revealed: bool = False) -> PoseCheck:
+    """The model's pixels under the pose, sampled once from `image` ((H, W, C) float32, the
+    tracker's LK image of frame t).
+
+    - `matched`: the pose explains them.
+    - `cost`: what the pose leaves unexplained, an occluder's pixels counted at most `tol` each.
+    - `revealed` (only when asked, it is the costly one): the pixels that show neither their own
+      colour nor an occluder's but what surrounded the object at frame 0. The object has left that
+      pose: what covers a still object is something new; what a moving object uncovers is the table.
+    """
     uv = project_points(model.X, rvec, tvec, K)
-    val, inside = _bilinear(frame.sharp, uv)
+    val, inside = _bilinear(image, uv)
     r = np.abs(val - model.colour).mean(axis=1)
-    return float((inside & (r <= tol)).sum() / max(model.X.shape[0], 1))
-
-
-def revealed_fraction(model: ObjectModel, frame: Frame, rvec, tvec, K: np.ndarray, tol: float) -> float:
-    """The fraction of the model's pixels that, under the pose, show neither their own colour nor
-    an occluder's but what surrounded the object at frame 0: the object has left that pose (what
-    covers a still object is something new; what a moving object uncovers is the table)."""
-    if model.around.shape[1] == 0:
-        return 0.0
-    uv = project_points(model.X, rvec, tvec, K)
-    val, inside = _bilinear(frame.sharp, uv)
-    own = np.abs(val - model.colour).mean(axis=1) <= tol
-    cand = np.flatnonzero(inside & ~own)
-    if cand.size == 0:
-        return 0.0
-    d = np.abs(val[cand][:, None, :] - model.around[cand]).mean(axis=2).min(axis=1)
-    return float((d <= tol).sum() / max(model.X.shape[0], 1))
-
-
-def truncated_cost(model: ObjectModel, frame: Frame, rvec, tvec, K: np.ndarray, tol: float) -> float:
-    """The mean colour residual of the model's pixels under the pose, each capped at `tol` (a pixel
-    outside the image costs `tol`): what the pose leaves unexplained, occluders counted once."""
-    uv = project_points(model.X, rvec, tvec, K)
-    val, inside = _bilinear(frame.sharp, uv)
-    r = np.minimum(np.abs(val - model.colour).mean(axis=1), tol)
-    return float(np.where(inside, r, tol).mean())
+    n = max(model.X.shape[0], 1)
+    own = inside & (r <= tol)
+    left = float("nan")
+    if revealed:
+        left = 0.0
+        cand = np.flatnonzero(inside & ~own)
+        if model.around.shape[1] and cand.size:
+            d = np.abs(val[cand][:, None, :] - model.around[cand]).mean(axis=2).min(axis=1)
+            left = float((d <= tol).sum() / n)
+    return PoseCheck(matched=float(own.sum() / n), cost=float(np.where(inside, np.minimum(r, tol), tol).mean()),
+                     revealed=left)

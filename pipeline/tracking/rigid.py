@@ -40,8 +40,7 @@ import numpy as np
 from pipeline.core.context import StageContext
 from pipeline.core.types import Observation, Rollout, Track2D
 from pipeline.tracking.embedded import LKConfig, LucasKanadeTracker, _chroma, _neighbourhood_chroma, lk_step
-from pipeline.tracking.photometric import (Frame, PhotometricConfig, matched_fraction, object_model, revealed_fraction,
-                                           truncated_cost)
+from pipeline.tracking.photometric import PhotometricConfig, check_pose, object_model
 from pipeline.tracking.photometric import project_points as _project
 
 
@@ -145,6 +144,8 @@ class _Fit:
         self.ok[0] = True
         self.inlier = np.zeros((T, groups.size), dtype=bool)
         self.inlier[0] = np.isfinite(self.X0).all(axis=1)
+        self.centres = {m: np.nanmean(self.X0[self.members[m]], axis=0) if self.members[m].size else np.zeros(3)
+                        for m in self.instances}  # each instance's frame-0 centre (camera frame)
         self.models: dict[int, object] | None = None
         self._masks = np.asarray(observation.instance_masks)
         self._depth = np.asarray(observation.depth)
@@ -211,7 +212,7 @@ class _Fit:
                                                cfg.photometric.max_pixels, others=(self._masks != 0) & (self._masks != m),
                                                ring_px=cfg.photometric.ring_px)
                                for m in self.instances}
-            dense = Frame(images[t])
+            dense = np.asarray(images[t], dtype=np.float32)
         for j, m in enumerate(self.instances):
             idx = self.members[m]
             if cfg.anchor_lk is not None:
@@ -253,7 +254,7 @@ class _Fit:
                 fb_error[t, back[seen]] = 0.0
             self.inlier[t, idx] = visible[t, idx]
 
-    def _choose(self, t: int, j: int, model, dense: Frame, pnp):
+    def _choose(self, t: int, j: int, model, dense: np.ndarray, pnp):
         """The pose the object's own pixels explain best, and its matched fraction (None: none passes).
 
         The support points' PnP fit, where there is one, it is a plausible step (`_plausible_step`)
@@ -262,20 +263,16 @@ class _Fit:
         pixels there do not show the table it uncovered (`hold_max_revealed`). Fewer than
         `min_matched` of them explained: no fit."""
         cfg, pc = self.cfg, self.cfg.photometric
-        prev = np.flatnonzero(self.ok[:t, j])
-        a = prev[-1]
+        a = np.flatnonzero(self.ok[:t, j])[-1]
         hold = (self.rvec[a, j].copy(), self.tvec[a, j].copy())
-        s_hold = matched_fraction(model, dense, *hold, self.K, pc.match_tol)
-        if pnp is not None and self._plausible_step(j, hold, pnp, t - a):
-            cost_hold = truncated_cost(model, dense, *hold, self.K, pc.match_tol)
-            cost_pnp = truncated_cost(model, dense, *pnp, self.K, pc.match_tol)
-            if cost_pnp < cost_hold - cfg.hold_margin:
-                best, s_best = pnp, matched_fraction(model, dense, *pnp, self.K, pc.match_tol)
-            else:
-                best, s_best = hold, s_hold
-        elif revealed_fraction(model, dense, *hold, self.K, pc.match_tol) < cfg.hold_max_revealed:
-            best, s_best = hold, s_hold
-        else:
+        plausible = pnp is not None and self._plausible_step(j, hold, pnp, t - a)
+        at_hold = check_pose(model, dense, *hold, self.K, pc.match_tol, revealed=not plausible)
+        best, s_best = hold, at_hold.matched
+        if plausible:
+            at_pnp = check_pose(model, dense, *pnp, self.K, pc.match_tol)
+            if at_pnp.cost < at_hold.cost - cfg.hold_margin:
+                best, s_best = pnp, at_pnp.matched
+        elif at_hold.revealed >= cfg.hold_max_revealed:
             best, s_best = None, -1.0
         if s_best < cfg.min_matched:
             return None, s_best
@@ -286,7 +283,7 @@ class _Fit:
         at most `turn_step_deg` per frame (and `turn_cap_deg` in all) and its range changed at most
         `range_step_m` per frame (and `range_cap_m`): what its pixels cannot tell apart."""
         cfg = self.cfg
-        c = np.nanmean(self.X0[self.members[self.instances[j]]], axis=0)
+        c = self.centres[self.instances[j]]
         R_hold = cv2.Rodrigues(np.reshape(hold[0], 3).astype(np.float64))[0]
         R_new = cv2.Rodrigues(np.reshape(pose[0], 3).astype(np.float64))[0]
         r_hold = np.linalg.norm(R_hold @ c + np.reshape(hold[1], 3))

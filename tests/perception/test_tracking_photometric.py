@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
-from pipeline.tracking.photometric import (Frame, matched_fraction, object_model, project_points, revealed_fraction,
-                                           truncated_cost)
+from pipeline.tracking.photometric import check_pose, object_model, project_points
 from pipeline.tracking.rigid import RigidSupportConfig, RigidSupportTracker
 from tests.perception import _synth as S
 
@@ -49,16 +49,16 @@ def test_the_pose_that_explains_the_frame_matches_and_the_one_left_behind_reveal
     frames, mask, depth = _scene(offset=(12.0, 5.0))
     model = object_model(frames[0].astype(np.float32), mask, depth, K, 500)
     assert model is not None and 200 <= model.X.shape[0] <= 500
-    f0, f1 = Frame(frames[0]), Frame(frames[1])
-    assert matched_fraction(model, f0, ZERO, ZERO, K, 14.0) == 1.0
-    assert revealed_fraction(model, f0, ZERO, ZERO, K, 14.0) == 0.0
+    f0, f1 = frames[0].astype(np.float32), frames[1].astype(np.float32)
+    assert check_pose(model, f0, ZERO, ZERO, K, 14.0).matched == 1.0
+    assert check_pose(model, f0, ZERO, ZERO, K, 14.0, revealed=True).revealed == 0.0
     moved = _shift((12.0, 5.0))
-    assert matched_fraction(model, f1, ZERO, moved, K, 14.0) > 0.97
+    assert check_pose(model, f1, ZERO, moved, K, 14.0).matched > 0.97
     # At the place it left, the object's pixels show the table it stood on: more of them than the
     # tracker lets a kept pose show.
-    assert matched_fraction(model, f1, ZERO, ZERO, K, 14.0) < 0.6
-    assert revealed_fraction(model, f1, ZERO, ZERO, K, 14.0) > RigidSupportConfig().hold_max_revealed
-    assert truncated_cost(model, f1, ZERO, moved, K, 14.0) < 0.25 * truncated_cost(model, f1, ZERO, ZERO, K, 14.0)
+    assert check_pose(model, f1, ZERO, ZERO, K, 14.0).matched < 0.6
+    assert check_pose(model, f1, ZERO, ZERO, K, 14.0, revealed=True).revealed > RigidSupportConfig().hold_max_revealed
+    assert check_pose(model, f1, ZERO, moved, K, 14.0).cost < 0.25 * check_pose(model, f1, ZERO, ZERO, K, 14.0).cost
     # The pixels land where the projection says.
     uv = project_points(model.X, ZERO, moved, K)
     uv0 = project_points(model.X, ZERO, ZERO, K)
@@ -68,10 +68,10 @@ def test_the_pose_that_explains_the_frame_matches_and_the_one_left_behind_reveal
 def test_an_occluder_over_a_still_object_is_not_the_table():
     frames, mask, depth = _scene(occluder=True)
     model = object_model(frames[0].astype(np.float32), mask, depth, K, 500)
-    f1 = Frame(frames[1])
-    m = matched_fraction(model, f1, ZERO, ZERO, K, 14.0)
+    f1 = frames[1].astype(np.float32)
+    m = check_pose(model, f1, ZERO, ZERO, K, 14.0).matched
     assert 0.3 < m < 0.7, m  # half of it covered
-    assert revealed_fraction(model, f1, ZERO, ZERO, K, 14.0) < 0.05
+    assert check_pose(model, f1, ZERO, ZERO, K, 14.0, revealed=True).revealed < 0.05
 
 
 def test_a_still_object_stays_still_while_an_occluder_drags_its_points():
@@ -128,7 +128,6 @@ def test_a_fit_the_object_cannot_have_made_is_refused():
 
     def turned(deg, axis=(0.0, 0.0, 1.0)):
         # turned about the object's own centre (camera frame), so only the rotation changes
-        import cv2
         c = np.nanmean(fit.X0, axis=0)
         rvec = np.radians(deg) * np.asarray(axis)
         R = cv2.Rodrigues(rvec.reshape(3, 1))[0]
