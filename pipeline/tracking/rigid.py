@@ -26,6 +26,9 @@ come from the observation's depth, and a RANSAC PnP maps them onto their pixels 
   with an occluder over a still object fit a motion it never made), and, with no fit at all, only
   while the object's pixels there do not show the table it uncovered by moving.
 
+Optionally (`carry`, off by default: measured, see its comment), an object that left its place
+unseen moves with what covers it (`carry.py`).
+
 The support tracks and the fitted motions travel with the keypoints' tracks (`Track2D.support_*`):
 lifting carries the keypoints by the same motion in 3D, its range corrected by the video depth.
 """
@@ -40,6 +43,7 @@ import numpy as np
 from pipeline.core.context import StageContext
 from pipeline.core.types import Observation, Rollout, Track2D
 from pipeline.tracking.embedded import LKConfig, LucasKanadeTracker, _chroma, _neighbourhood_chroma, lk_step
+from pipeline.tracking.carry import carried_pose
 from pipeline.tracking.photometric import PhotometricConfig, check_pose, object_model
 from pipeline.tracking.photometric import project_points as _project
 
@@ -76,6 +80,19 @@ class RigidSupportConfig:
     turn_step_deg: float = 25.0  # a fit that turned the object more than this per frame since the last fit ...
     turn_cap_deg: float = 60.0  # ... or more than this in all is refused: a cube's faces map onto each
     # other by a quarter turn, so points sliding over a covered cube fit one as well as no motion
+    carry: bool = False  # an object that left its place unseen moves with what covered it (`_carried`). Off: it
+    # follows a carried block in the image (place-securely, seed 203: 180 px -> 12 px) but its range stays
+    # where it was last seen (lifted 2-12 cm off), and on `bench tracking` seeds 100-101 it rejected 43 of 96
+    # clean rollouts against 42 without it, and the demo's accepted rollout failed.
+    carry_lk: LKConfig = field(default_factory=lambda: LKConfig(win=9, levels=2, fine_levels=None, max_patch_error=40.0,
+                                                               fb_threshold_px=1.0))  # small windows: the table beside it is still
+    carry_points: int = 60  # pixels of the object's footprint tracked to measure its carrier's motion
+    carry_min_points: int = 8  # fewer of them followed by LK: no carrier
+    carry_agree_px: float = 1.5  # a footprint pixel this close to the median motion moves with the carrier
+    carry_agree_fraction: float = 0.6  # fewer of them than this: the footprint does not move as one
+    carry_min_px: float = 0.5  # a carrier that moved less than this did not carry the object away
+    carry_max_revealed: float = 0.3  # a carried pose whose pixels show more of what it stood on is refused ...
+    carry_margin: float = 0.03  # ... and so is one that does not explain them better than the last pose by this
 
 
 def _camera_points(uv: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -227,7 +244,7 @@ class _Fit:
                     if n_in >= max(cfg.min_points, cfg.min_inlier_fraction * sel.size):
                         pnp = fit
             model = None if dense is None else self.models.get(m)
-            pose, score = (pnp, np.nan) if model is None else self._choose(t, j, model, dense, pnp)
+            pose, score = (pnp, np.nan) if model is None else self._choose(t, j, model, dense, pnp, images)
             if pose is None:
                 continue
             rvec, tvec = pose
@@ -254,7 +271,7 @@ class _Fit:
                 fb_error[t, back[seen]] = 0.0
             self.inlier[t, idx] = visible[t, idx]
 
-    def _choose(self, t: int, j: int, model, dense: np.ndarray, pnp):
+    def _choose(self, t: int, j: int, model, dense: np.ndarray, pnp, images):
         """The pose the object's own pixels explain best, and its matched fraction (None: none passes).
 
         The support points' PnP fit, where there is one, it is a plausible step (`_plausible_step`)
@@ -272,11 +289,36 @@ class _Fit:
             at_pnp = check_pose(model, dense, *pnp, self.K, pc.match_tol)
             if at_pnp.cost < at_hold.cost - cfg.hold_margin:
                 best, s_best = pnp, at_pnp.matched
-        elif at_hold.revealed >= cfg.hold_max_revealed:
-            best, s_best = None, -1.0
+        else:
+            if cfg.carry and a == t - 1:
+                # Covered and moving: what covers it carries it (few of its pixels show), or, where
+                # that cannot be measured for a frame, it keeps its velocity.
+                for cand in (self._carried(t, j, model, images), self._coasted(t, j)):
+                    if cand is None:
+                        continue
+                    at = check_pose(model, dense, *cand, self.K, pc.match_tol, revealed=True)
+                    if at.revealed < cfg.carry_max_revealed and (
+                            at.revealed < at_hold.revealed - cfg.carry_margin or at.matched > at_hold.matched + cfg.carry_margin):
+                        return cand, at.matched
+            if at_hold.revealed >= cfg.hold_max_revealed:
+                best, s_best = None, -1.0
         if s_best < cfg.min_matched:
             return None, s_best
         return best, s_best
+
+    def _coasted(self, t: int, j: int):
+        """The constant-velocity pose at t of an object carried at t-1 (None: it was not moving)."""
+        if t < 3 or not self.ok[t - 2, j]:
+            return None
+        rvec, tvec = self.predict(t, j)
+        if np.abs(tvec - self.tvec[t - 1, j]).max() < 1e-6:
+            return None
+        return rvec, tvec
+
+    def _carried(self, t: int, j: int, model, images):
+        """The object's pose at t moved by what covers it (`carry.carried_pose`), or None."""
+        return carried_pose(model, self.rvec[t - 1, j], self.tvec[t - 1, j], self.centres[self.instances[j]],
+                            images[t - 1], images[t], self.K, self.cfg)
 
     def _plausible_step(self, j: int, hold, pose, gap: int) -> bool:
         """Whether `pose` is a motion the object can have made in `gap` frames since `hold`: it turned

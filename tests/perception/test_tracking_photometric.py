@@ -144,3 +144,67 @@ def test_a_fit_the_object_cannot_have_made_is_refused():
     assert not fit._plausible_step(0, hold, (np.zeros(3), 0.3 * ray), 1)  # a PnP fit shrunk into what is seen
     assert not fit._plausible_step(0, hold, (np.zeros(3), 0.3 * ray), 40)  # never more than range_cap_m
     assert cfg.turn_cap_deg < 90.0 and cfg.range_cap_m < 0.3
+
+
+def _carry_scene(carry: bool, T: int = 24, start: int = 8, step=(3.0, 1.0)):
+    """A small yellow square on the table, covered from frame 3 by a textured grey gripper bigger than it.
+    From `start` the gripper moves by `step` px per frame, with the square under it (`carry`) or
+    without it (the square vanished under the gripper: the table shows where it stood)."""
+    h, g = 7, 11  # half sides: the square, the gripper
+    table = np.clip(np.rint(_table()), 0, 255).astype(np.uint8)
+    grip = (60.0 + 0.4 * (S.texture(2 * g + 1, 2 * g + 1, 5).mean(axis=2) - 128.0)).clip(10, 120)  # dark, like its fingers
+    block = (np.array([225.0, 195.0, 40.0]) + 0.3 * (S.texture(2 * h + 1, 2 * h + 1, 8) - 128.0)).clip(0, 255)
+    c0 = np.array([150.0, 120.0])
+    frames = np.repeat(table[None], T, axis=0)
+    truth = np.zeros((T, 2))
+    for t in range(T):
+        k = max(0, t - start + 1)
+        pos = c0 + k * np.asarray(step)
+        truth[t] = pos if carry else c0
+        sq = np.rint(truth[t]).astype(int)
+        if carry or t < start:
+            frames[t, sq[1] - h:sq[1] + h + 1, sq[0] - h:sq[0] + h + 1] = block.astype(np.uint8)
+        if t >= 3:
+            gp = np.rint(pos + np.array([-7.0, -7.0])).astype(int)  # covers all but a strip of the square
+            frames[t, gp[1] - g:gp[1] + g + 1, gp[0] - g:gp[0] + g + 1] = grip[..., None].astype(np.uint8)
+    mask = np.zeros((S.H, S.W), np.int32)
+    c = np.rint(c0).astype(int)
+    mask[c[1] - h:c[1] + h + 1, c[0] - h:c[0] + h + 1] = 1
+    depth = np.where(mask == 1, 0.8, 1.0).astype(np.float32)
+    return frames, mask, depth, truth
+
+
+def _carried_track(frames, mask, depth, cfg=RigidSupportConfig(carry=True)):
+    from pipeline.core.types import Observation, Rollout
+    obs = Observation(rgb=frames[0], depth=depth, camera=S.camera(), instruction="", instance_masks=mask,
+                      instance_names={1: "block"}, backend="test:synthetic")
+    q = np.array([[150.0, 120.0]])
+    rollout = Rollout(index=0, frames=frames, fps=8.0, backend="test")
+    tr = RigidSupportTracker(cfg).track(rollout, q, None, support_mask=mask, observation=obs)
+    return tr, np.asarray(tr.support_motion, dtype=np.float64)[:, 0]
+
+
+def test_an_object_carried_off_under_its_gripper_moves_with_it():
+    frames, mask, depth, truth = _carry_scene(carry=True)
+    tr, motion = _carried_track(frames, mask, depth)
+    fitted = np.isfinite(motion).all(axis=(1, 2))
+    assert fitted.all(), np.flatnonzero(~fitted)
+    # Where the motion puts the square's centre against where it is: within 2 px after 16 frames
+    # and 48 px of travel, with a strip of the square showing.
+    c = np.array([[0.0, 0.0, 0.8]]) + np.array([(150.0 - K[0, 2]) * 0.8 / K[0, 0], (120.0 - K[1, 2]) * 0.8 / K[1, 1], 0.0])
+    placed = np.array([project_points(c, cv2.Rodrigues(m[:3, :3])[0], m[:3, 3], K)[0] for m in motion])
+    err = np.linalg.norm(placed - truth, axis=1)
+    assert err.max() < 2.0, np.round(err, 2)
+    assert np.linalg.norm(tr.uv[-1, 0] - truth[-1]) < 2.5
+    # Without the carrier (the default) the square is lost once it leaves its place: no motion there.
+    _, off = _carried_track(frames, mask, depth, RigidSupportConfig())
+    assert not np.isfinite(off[-8:]).all(axis=(1, 2)).any()
+
+
+def test_an_object_that_vanished_under_a_moving_gripper_is_not_carried():
+    frames, mask, depth, _ = _carry_scene(carry=False)
+    _, motion = _carried_track(frames, mask, depth)
+    # Where it stood the table shows: the gripper moving away did not take it along.
+    fitted = np.isfinite(motion).all(axis=(1, 2))
+    moved = np.abs(motion[fitted, :3, 3]).max()
+    assert moved < 1e-6 or not fitted[-8:].any(), (moved, np.flatnonzero(fitted))
