@@ -48,6 +48,11 @@ from pipeline.tracking.photometric import PhotometricConfig, check_pose, object_
 from pipeline.tracking.photometric import project_points as _project
 
 
+def _small_lk() -> LKConfig:
+    """LK with small windows and few levels: what a re-measurement against a prediction needs."""
+    return LKConfig(win=9, levels=2, fine_levels=None, max_patch_error=40.0, fb_threshold_px=1.0)
+
+
 @dataclass(frozen=True)
 class RigidSupportConfig:
     """The LK tracker's parameters and the per-frame rigid fit of every instance."""
@@ -64,8 +69,7 @@ class RigidSupportConfig:
     chroma_tol: float = 0.07  # rg-chromaticity distance within which a pixel shows a point's frame-0 colour
     ransac_iterations: int = 60
     revive_inlier_fraction: float = 0.8  # dropped points are put back only after a fit this clear
-    anchor_lk: LKConfig | None = field(default_factory=lambda: LKConfig(
-        win=9, levels=2, fine_levels=None, max_patch_error=40.0, fb_threshold_px=1.0))  # frame 0 -> t
+    anchor_lk: LKConfig | None = field(default_factory=_small_lk)  # frame 0 -> t
     anchor_search_px: float = 12.0  # an anchored measurement this far from the prediction is refused
     grey_weight: float = 0.5  # weight of the grey levels beside the chromaticity in the image LK runs on
     photometric: PhotometricConfig | None = field(default_factory=PhotometricConfig)  # the dense check (None: off)
@@ -80,12 +84,11 @@ class RigidSupportConfig:
     turn_step_deg: float = 25.0  # a fit that turned the object more than this per frame since the last fit ...
     turn_cap_deg: float = 60.0  # ... or more than this in all is refused: a cube's faces map onto each
     # other by a quarter turn, so points sliding over a covered cube fit one as well as no motion
-    carry: bool = False  # an object that left its place unseen moves with what covered it (`_carried`). Off: it
+    carry: bool = False  # an object that left its place unseen moves with what covered it (`carry.py`). Off: it
     # follows a carried block in the image (place-securely, seed 203: 180 px -> 12 px) but its range stays
     # where it was last seen (lifted 2-12 cm off), and on `bench tracking` seeds 100-101 it rejected 43 of 96
     # clean rollouts against 42 without it, and the demo's accepted rollout failed.
-    carry_lk: LKConfig = field(default_factory=lambda: LKConfig(win=9, levels=2, fine_levels=None, max_patch_error=40.0,
-                                                               fb_threshold_px=1.0))  # small windows: the table beside it is still
+    carry_lk: LKConfig = field(default_factory=_small_lk)  # t-1 -> t: the still table beside it stays out
     carry_points: int = 60  # pixels of the object's footprint tracked to measure its carrier's motion
     carry_min_points: int = 8  # fewer of them followed by LK: no carrier
     carry_agree_px: float = 1.5  # a footprint pixel this close to the median motion moves with the carrier
@@ -293,7 +296,9 @@ class _Fit:
             if cfg.carry and a == t - 1:
                 # Covered and moving: what covers it carries it (few of its pixels show), or, where
                 # that cannot be measured for a frame, it keeps its velocity.
-                for cand in (self._carried(t, j, model, images), self._coasted(t, j)):
+                carried = carried_pose(model, self.rvec[a, j], self.tvec[a, j], self.centres[self.instances[j]],
+                                       images[a], images[t], self.K, cfg)
+                for cand in (carried, self._coasted(t, j)):
                     if cand is None:
                         continue
                     at = check_pose(model, dense, *cand, self.K, pc.match_tol, revealed=True)
@@ -307,18 +312,11 @@ class _Fit:
         return best, s_best
 
     def _coasted(self, t: int, j: int):
-        """The constant-velocity pose at t of an object carried at t-1 (None: it was not moving)."""
-        if t < 3 or not self.ok[t - 2, j]:
-            return None
+        """The constant-velocity pose at t (`predict`) where it moved the object since t-1, else None."""
         rvec, tvec = self.predict(t, j)
         if np.abs(tvec - self.tvec[t - 1, j]).max() < 1e-6:
             return None
         return rvec, tvec
-
-    def _carried(self, t: int, j: int, model, images):
-        """The object's pose at t moved by what covers it (`carry.carried_pose`), or None."""
-        return carried_pose(model, self.rvec[t - 1, j], self.tvec[t - 1, j], self.centres[self.instances[j]],
-                            images[t - 1], images[t], self.K, self.cfg)
 
     def _plausible_step(self, j: int, hold, pose, gap: int) -> bool:
         """Whether `pose` is a motion the object can have made in `gap` frames since `hold`: it turned
