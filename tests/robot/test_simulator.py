@@ -371,7 +371,10 @@ def test_restart_on_the_same_address(host):
 
 
 def test_robot_sim_main_serves_until_ctrl_c(host):
-    code = ("from pipeline.robot.simulator import robot_sim_main; "
+    # Ctrl-C as a terminal delivers it: a shell that starts this test run in the background has
+    # the run inherit SIGINT ignored, which Python then keeps for the child too.
+    code = ("import signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from pipeline.robot.simulator import robot_sim_main; "
             f"raise SystemExit(robot_sim_main({host!r}, 29999, 30004))")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, cwd=Path(__file__).resolve().parents[2])
