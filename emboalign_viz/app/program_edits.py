@@ -1,6 +1,6 @@
 """Live edits of the constraint program, eps and lambda: what "Apply" does, off the callback thread.
 
-An edit is a `ProgramEdit` (new source, the constraints switched off, eps, lambda). `apply_edit` runs
+An edit is a `ProgramEdit` (new source, the constraints switched off, eps, lambda, lift_all). `apply_edit` runs
 on the app's worker thread: it stores the program as a new version (none is overwritten; the session
 saves every version), changes the config, re-runs selection (the costs of every lifted rollout, then
 Eq. 5) and then everything downstream that had run before, and returns an `EditResult` saying what
@@ -37,6 +37,7 @@ class ProgramEdit:
     disabled: frozenset[str] | None = None  # constraint names switched off in the new version
     eps: float | None = None
     lam: float | None = None
+    lift_all: bool | None = None  # lift (and cost) every rollout, not only up to the accepted one
     client_id: int | None = None  # who applied it (notifications say "from another browser")
     submitted: float = field(default_factory=time.perf_counter)
 
@@ -49,7 +50,7 @@ class EditResult:
     version: int | None  # the program version now active (None if the edit made none)
     previous_version: int | None
     new_program: bool  # a new program version was stored
-    config_changes: dict[str, tuple[float, float]]  # field -> (before, after)
+    config_changes: dict[str, tuple[float, float]]  # field -> (before, after); lift_all as bools
     accepted_before: int | None
     accepted_after: int | None
     newly_accepted: tuple[int, ...]
@@ -70,7 +71,7 @@ class EditResult:
         if self.new_program:
             parts.append(f"program v{self.version} active")
         for k, (a, b) in self.config_changes.items():
-            parts.append(f"{k} {a:.4g} → {b:.4g}")
+            parts.append(f"{k} {a} → {b}" if isinstance(a, bool) else f"{k} {a:.4g} → {b:.4g}")
         if self.newly_accepted:
             parts.append("newly accepted: " + ", ".join(f"rollout {i}" for i in self.newly_accepted))
         if self.newly_rejected:
@@ -150,8 +151,11 @@ def apply_edit(trial, edit: ProgramEdit, run_stage: Callable[[str], Any],
         changes["eps"] = float(edit.eps)
     if edit.lam is not None and float(edit.lam) != float(trial.config.optimize.lam):
         changes["lam"] = float(edit.lam)
+    if edit.lift_all is not None and bool(edit.lift_all) != bool(trial.config.lift_all):
+        changes["lift_all"] = bool(edit.lift_all)
     if changes:
-        old = {"eps": float(trial.config.eps), "lam": float(trial.config.optimize.lam)}
+        old = {"eps": float(trial.config.eps), "lam": float(trial.config.optimize.lam),
+               "lift_all": bool(trial.config.lift_all)}
         try:
             trial.set_config(**changes)
             config_changes = {k: (old[k], v) for k, v in changes.items()}

@@ -18,6 +18,7 @@ import viser
 
 from emboalign_viz.app.panels import ClientScene, RolloutsPanel, SharedScene, StageBar, TimeControls
 from emboalign_viz.app.panels.annotate import AnnotatePanel, open_in_app
+from emboalign_viz.app.panels.compare import ComparePanel
 from emboalign_viz.app.panels.constraints import ConstraintsPanel
 from emboalign_viz.app.panels.dispatch import DispatchPanel, LiveRobot
 from emboalign_viz.app.panels.keypoints import KeypointsPanel
@@ -70,26 +71,32 @@ class ClientView:
         self.time = TimeControls(gui, self.state, client_id, on_frame=self._frame_changed,
                                  on_rollout_step=self.step_rollout, on_next_stage=self._next_stage)
         self.stages = StageBar(gui, self.state, self.notify)
+        self.scene = ClientScene(target.scene, self.state, client_id, prefix=f"/client{client_id}", gui=gui,
+                                 target=target, shared=app.shared)
         # The rollouts and their evidence get a window of their own, docked left of the scene.
         self.side_panel = gui.add_panel()
         with self.side_panel.add_tab("Rollouts", viser.Icon.MOVIE):
-            self.rollouts = RolloutsPanel(gui, self.state, client_id, on_select=self.select_rollout)
+            self.rollouts = RolloutsPanel(gui, self.state, client_id, on_select=self.select_rollout,
+                                          notify=self.notify)
         with self.side_panel.add_tab("Keypoints", viser.Icon.POINT):
             self.keypoints = KeypointsPanel(gui, self.state, self.notify, scene=target.scene,
                                             prefix=f"/client{client_id}")
         with self.side_panel.add_tab("Annotate", viser.Icon.TAG):
             self.annotate = AnnotatePanel(gui, self.state, client_id, self.notify,
-                                          open_session=lambda path: open_in_app(self.app, path))
+                                          open_session=lambda path: open_in_app(self.app, path), jump=self.jump_to)
         with self.side_panel.add_tab("Constraints", viser.Icon.MATH_FUNCTION):
             self.constraints = ConstraintsPanel(gui, self.state, client_id, self.notify)
         with self.side_panel.add_tab("Optimizer", viser.Icon.CHART_LINE):
-            self.optimizer = OptimizerPanel(gui, target.scene, self.state, client_id, prefix=f"/client{client_id}")
+            self.optimizer = OptimizerPanel(gui, target.scene, self.state, client_id, prefix=f"/client{client_id}",
+                                            overlays=self.scene)
+        with self.side_panel.add_tab("Compare", viser.Icon.GIT_COMPARE):
+            self.compare = ComparePanel(gui, target.scene, self.state, client_id, prefix=f"/client{client_id}",
+                                        notify=self.notify)
         with self.side_panel.add_tab("Robot", viser.Icon.ROBOT):
             self.robot = DispatchPanel(gui, target.scene, self.state, app.robot, client_id, self.notify,
                                        prefix=f"/client{client_id}")
         self.side_panel.dock_left()
         self.side_panel.set_width(480)
-        self.scene = ClientScene(target.scene, self.state, client_id, prefix=f"/client{client_id}")
         self._lock = threading.RLock()
         self._unsubscribe = self.state.subscribe(self._store_changed)
         self.update_all()
@@ -128,6 +135,7 @@ class ClientView:
             self.annotate.update()
             self.optimizer.update()
             self.scene.update()
+            self.compare.update()
 
     # ---- user actions -------------------------------------------------------------------------
 
@@ -150,11 +158,22 @@ class ClientView:
         j = order.index(cur) if cur in order else 0
         self.select_rollout(order[(j + d) % len(order)])
 
+    def jump_to(self, rollout: int | None, frame: int | None) -> None:
+        """Show `rollout` at `frame` in this browser (a bookmark's moment); None leaves that one; playback pauses."""
+        with self._lock:
+            if self.state.client(self.client_id).playing:
+                self.time.toggle_play()
+            if rollout is not None:
+                self.select_rollout(rollout)
+            if frame is not None:
+                self.time.set_frame(frame)
+
     def _frame_changed(self, t: int) -> None:
         with self._lock:
             self.rollouts.redraw_frame()
             self.annotate.follow_view(frame_only=True)
             self.scene.redraw_frame()
+            self.compare.redraw_frame()
 
     def _next_stage(self) -> None:
         self.stages.next_button.value = True
@@ -194,7 +213,7 @@ class ClientView:
         """Stop listening to the store and take every panel of this view off the page."""
         self._unsubscribe()
         for p in (self.time, self.stages, self.rollouts, self.keypoints, self.annotate, self.constraints,
-                  self.optimizer, self.robot, self.scene):
+                  self.optimizer, self.robot, self.scene, self.compare):
             p.remove()
         self.session_folder.remove()
         self.side_panel.remove()
@@ -294,6 +313,7 @@ class App:
                 self.state.drop_client(client.client_id)
         if view is not None:
             view._unsubscribe()
+            view.scene.detach()
             view.robot.remove()
         self.robot.client_left(client.client_id)
 

@@ -97,6 +97,25 @@ def cmd_bench(args) -> int:
         else:
             bench_viewer(args.n, args.frames)
         return 0
+    if args.bench == "triage":
+        from emboalign_viz.bench.triage import bench_triage, format_bench_triage
+
+        result = bench_triage(tasks=parse_tasks(args.tasks), seeds=parse_seeds(args.seeds), bases=args.bases,
+                              quiet=args.json)
+        if args.json:
+            print_json(result)
+        else:
+            sys.stdout.write(format_bench_triage(result) + "\n")
+        return 0
+    if args.bench == "review":
+        from emboalign_viz.bench.review import bench_review, format_bench_review
+
+        result = bench_review()
+        if args.json:
+            print_json(result)
+        else:
+            sys.stdout.write(format_bench_review(result) + "\n")
+        return 0
     if args.bench == "optimize":
         result = bench_optimize_cli(T=args.frames)
     else:

@@ -121,6 +121,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--n", type=int, default=16)
     b.add_argument("--frames", type=int, default=48)
 
+    b = bsub.add_parser("triage", help="failure triage against one known injected cause per trial")
+    b.add_argument("--tasks", default="all")
+    b.add_argument("--seeds", default="200-209", help="evaluation seeds to take base trials from (A-B or a list)")
+    b.add_argument("--bases", type=int, default=12, help="base trials (each gives 5 trials: 4 causes + a clean one)")
+    b.add_argument("--json", action="store_true")
+    b = bsub.add_parser("review", help="explain / badge / triage timings against their targets")
+    b.add_argument("--json", action="store_true")
+
     p = sub.add_parser("constraints", help="constraint programs")
     csub = p.add_subparsers(dest="constraints", required=True)
     c = csub.add_parser("check", help="compile a program and evaluate every constraint once")
@@ -140,6 +148,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tag", action="append", default=None, help="only sessions with this tag (repeatable)")
     p.add_argument("--author", action="append", default=None, help="only this annotator (repeatable)")
     p.add_argument("--include-benchmark", action="store_true", help="mix benchmark sessions into the main tables")
+
+    p = sub.add_parser("explain", help="what would change each rollout's decision, from the stored costs")
+    p.add_argument("session", help="a session directory or id; DIR@N takes selection version N of it")
+    p.add_argument("--rollout", type=int, default=None, help="only this rollout")
+    p.add_argument("--store", type=Path, default=None)
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("triage", help="suggest a failure mode (machine suggestion, with evidence) for failed trials")
+    p.add_argument("target", help="a session directory, or a store directory (every session in it)")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("diff", help="what changed between two sessions, or two selection versions of one (DIR@N)")
+    p.add_argument("a", help="a session directory or id; DIR@N takes selection version N of it")
+    p.add_argument("b")
+    p.add_argument("--all", action="store_true", help="every rollout, not only those whose decision or cost changed")
+    p.add_argument("--store", type=Path, default=None)
+    p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("robot-sim", help="serve a simulated Dobot Nova 2 controller (TCP/IP V4) until Ctrl-C")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
@@ -207,6 +232,13 @@ def _cmd_app(args) -> int:
     return cmd_app(args)
 
 
+def _cmd_review(args) -> int:
+    from emboalign_viz.cli import review  # reads stored sessions only
+
+    return {"explain": review.cmd_explain, "triage": review.cmd_triage,
+            "diff": review.cmd_diff}[args.command](args)
+
+
 def _cmd_robot(args) -> int:
     from emboalign_viz.cli import robot  # heavy: the robot stack loads open3d (through pipeline.sim)
 
@@ -215,7 +247,9 @@ def _cmd_robot(args) -> int:
 
 HANDLERS = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session,
             "report": cmd_report, "demo": _cmd_app, "open": _cmd_app, "app": _cmd_app,
-            "robot-sim": _cmd_robot, "dispatch": _cmd_robot, "import": cmd_import, "world-model": cmd_world_model}
+            "robot-sim": _cmd_robot, "dispatch": _cmd_robot, "import": cmd_import, "world-model": cmd_world_model,
+            "explain": _cmd_review, "triage": _cmd_review,
+            "diff": _cmd_review}
 
 
 def main(argv: list[str] | None = None) -> int:

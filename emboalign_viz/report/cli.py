@@ -9,7 +9,7 @@ from typing import Callable, Sequence
 
 from emboalign_viz.report.build import build_report
 from emboalign_viz.report.charts import failure_chart, png_bytes, success_chart
-from emboalign_viz.report.model import BREAKDOWN_MODES, MODE_LABELS, Report
+from emboalign_viz.report.model import BOOKMARK_KEY_LABELS, BREAKDOWN_MODES, MODE_LABELS, Report
 from emboalign_viz.report.render import failure_modes_csv, markdown_success, success_csv, to_markdown, trials_csv
 from emboalign_viz.store.atomic import atomic_write_bytes
 from emboalign_viz.store.sessions import default_store_root
@@ -69,6 +69,8 @@ def report_cli(store: Path | str | None = None, out: Path | str | None = None, j
     write(f"failed trials: {report.failure_modes.failed}; " + ", ".join(
         f"{MODE_LABELS[m]} {report.failure_modes.percent[m]:.1f}%" for m in BREAKDOWN_MODES
         if report.failure_modes.counts[m]))
+    write(f"bookmarks: {report.bookmarks.total}" + "".join(
+        f"; {BOOKMARK_KEY_LABELS[k]} {n}" for k, n in report.bookmarks.counts.items() if n))
     write("wrote " + ", ".join(str(p) for p in paths))
     if json_out:
         write(json.dumps(report.to_dict(), separators=(",", ":")))

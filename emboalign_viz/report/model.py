@@ -17,6 +17,9 @@ TASK_LABELS: dict[str, str] = {"stack": "Stack", "press": "Press", "hammer": "Ha
                                "open-lid": "Open", "pour": "Pour", OTHER_TASK: "Other"}
 BREAKDOWN_MODES: tuple[str, ...] = (*FAILURE_MODES, UNLABELLED)
 MODE_LABELS: dict[str, str] = {**FAILURE_MODE_LABELS, UNLABELLED: "Unlabelled"}
+LABELLED_SUCCESS = "success"  # bookmarks of a session its annotators judged a success
+BOOKMARK_KEYS: tuple[str, ...] = (*BREAKDOWN_MODES, LABELLED_SUCCESS)
+BOOKMARK_KEY_LABELS: dict[str, str] = {**MODE_LABELS, LABELLED_SUCCESS: "None (labelled a success)"}
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,8 @@ class Trial:
     machine: VerdictEntry | None  # the machine verdict that would decide without people
     verdicts: tuple[VerdictEntry, ...]  # every verdict, oldest first
     variants: dict[str, bool] = field(default_factory=dict)  # benchmark.json: variant -> success
+    suggested: str | None = None  # the machine's suggested failure mode (triage), for a failed trial
+    suggested_confidence: float | None = None
 
 
 @dataclass(frozen=True)
@@ -120,6 +125,41 @@ class FailureBreakdown:
 
 
 @dataclass(frozen=True)
+class BookmarkCounts:
+    """Bookmarks per failure mode of their session's current human label (docs/annotations.md, "Report").
+
+    Keys are `BOOKMARK_KEYS`: the five modes, ``unlabelled`` (no label, or a failure whose mode
+    nobody gave) and ``success`` (the annotators judged the trial a success).
+    """
+
+    counts: dict[str, int]  # bookmarks, by BOOKMARK_KEYS
+    sessions: dict[str, int]  # sessions with at least one bookmark, by BOOKMARK_KEYS
+    by_session: dict[str, int]  # session id -> its bookmarks (counted sessions only)
+    left_out: int = 0  # bookmarks of sessions outside the report (filtered out, benchmark, not in the store)
+
+    @property
+    def total(self) -> int:
+        """Every counted bookmark."""
+        return sum(self.counts.values())
+
+
+@dataclass(frozen=True)
+class SuggestionAgreement:
+    """The machine's suggested failure modes beside the human labels, over the failed trials."""
+
+    suggested: dict[str, int]  # failed trials per suggested mode (FAILURE_MODES)
+    human: dict[str, int]  # failed trials per human-labelled mode (BREAKDOWN_MODES: unlabelled too)
+    both: int  # failed trials with a suggestion and a human mode
+    agree: int  # ... where the two are the same
+    matrix: dict[str, dict[str, int]]  # human mode -> suggested mode -> trials
+
+    @property
+    def agreement(self) -> float | None:
+        """How often the suggestion matches the human label (None when no trial has both)."""
+        return self.agree / self.both if self.both else None
+
+
+@dataclass(frozen=True)
 class Report:
     """The whole report: every trial, the tables and breakdowns, and what was left out."""
 
@@ -134,6 +174,8 @@ class Report:
     authors: tuple[str, ...]
     skipped: int  # sessions in the filters with neither a verdict nor an annotation
     problems: tuple[str, ...]  # unreadable sessions, malformed benchmark.json, labels of missing sessions
+    bookmarks: BookmarkCounts  # bookmarks of the sessions the main tables cover, per failure mode
+    suggestions: SuggestionAgreement | None = None  # machine suggestions vs human labels (main trials)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON of the whole report (what `--json` prints)."""
@@ -144,6 +186,11 @@ class Report:
             "benchmark_success": None if self.benchmark_success is None else _table_dict(self.benchmark_success),
             "benchmark_failure_modes": None if self.benchmark_failure_modes is None
             else _breakdown_dict(self.benchmark_failure_modes),
+            "bookmarks": _bookmarks_dict(self.bookmarks),
+            "suggestions": None if self.suggestions is None else {
+                "suggested": dict(self.suggestions.suggested), "human": dict(self.suggestions.human),
+                "both": self.suggestions.both, "agree": self.suggestions.agree,
+                "agreement": self.suggestions.agreement, "matrix": self.suggestions.matrix},
             "trials": [_trial_dict(t) for t in self.trials],
         }
 
@@ -160,10 +207,16 @@ def _breakdown_dict(b: FailureBreakdown) -> dict[str, Any]:
     return {"failed": b.failed, "counts": dict(b.counts), "percent": b.percent}
 
 
+def _bookmarks_dict(b: BookmarkCounts) -> dict[str, Any]:
+    return {"total": b.total, "counts": dict(b.counts), "sessions": dict(b.sessions),
+            "by_session": dict(b.by_session), "left_out": b.left_out}
+
+
 def _trial_dict(t: Trial) -> dict[str, Any]:
     return {
         "session_id": t.session_id, "task": t.task, "tags": list(t.tags), "benchmark": t.benchmark,
         "success": t.success, "decided_by": t.decided_by, "failure_mode": t.failure_mode, "majority": t.majority,
         "labels": [vars(a) for a in t.labels], "machine": None if t.machine is None else vars(t.machine),
         "verdicts": [vars(v) for v in t.verdicts], "variants": dict(t.variants),
+        "suggested": t.suggested, "suggested_confidence": t.suggested_confidence,
     }

@@ -7,9 +7,12 @@ import io
 from typing import Any
 
 from emboalign_viz.report.model import (
+    BOOKMARK_KEY_LABELS,
+    BOOKMARK_KEYS,
     BREAKDOWN_MODES,
     MODE_LABELS,
     TASK_LABELS,
+    BookmarkCounts,
     FailureBreakdown,
     Report,
     SuccessTable,
@@ -45,6 +48,32 @@ def markdown_breakdown(b: FailureBreakdown) -> str:
     return "\n".join(lines)
 
 
+def markdown_bookmarks(b: BookmarkCounts) -> str:
+    """Bookmarks per failure mode of their session's label in Markdown: bookmarks and sessions per mode, then totals."""
+    lines = ["| Failure mode of the session's label | Bookmarks | Sessions |", "|:---|---:|---:|"]
+    for k in BOOKMARK_KEYS:
+        lines.append(f"| {BOOKMARK_KEY_LABELS[k]} | {b.counts[k]} | {b.sessions[k]} |")
+    lines.append(f"| **All bookmarks** | **{b.total}** | {sum(b.sessions.values())} |")
+    return "\n".join(lines)
+
+
+def markdown_suggestions(sa) -> list[str]:
+    """Machine suggestions beside human labels: the matrix and the agreement."""
+    from emboalign_viz.report.model import BREAKDOWN_MODES, MODE_LABELS
+
+    cols = [m for m in sa.matrix[next(iter(sa.matrix))]]
+    agree = "–" if sa.agreement is None else f"{sa.agreement * 100:.0f}%"
+    out = ["## Machine suggestions and human labels", "",
+           "The machine suggestion is triage over the stored stage outputs (never a label: a human label always "
+           f"decides). Agreement over the {sa.both} failed trial(s) with both: **{agree}** ({sa.agree} of {sa.both}).", "",
+           "| human label \\ suggested | " + " | ".join(MODE_LABELS.get(c, "None") for c in cols) + " |",
+           "|:---|" + "---:|" * len(cols)]
+    for h in BREAKDOWN_MODES:
+        if sum(sa.matrix[h].values()):
+            out.append(f"| {MODE_LABELS[h]} | " + " | ".join(str(sa.matrix[h][c]) for c in cols) + " |")
+    return out + [""]
+
+
 def _verdicts_text(t: Trial) -> str:
     return "; ".join(f"{v.source}: {'success' if v.success else 'failure'}" + (f" ({v.reason})" if v.reason else "")
                      for v in t.verdicts) or "none"
@@ -77,6 +106,14 @@ def to_markdown(report: Report, charts: dict[str, str] | None = None) -> str:
             markdown_breakdown(report.failure_modes), ""]
     if "failure_modes" in charts:
         out += [f"![Failure modes]({charts['failure_modes']})", ""]
+    bm = report.bookmarks
+    out += [f"## Bookmarks per failure mode ({bm.total} bookmark(s))", "",
+            "Each bookmark counts under the failure mode of its session's current human label (several annotators: "
+            "their majority, as above); Unlabelled: no label, or a failure without a mode."
+            + (f" {bm.left_out} bookmark(s) of sessions outside this report are not counted." if bm.left_out else ""),
+            "", markdown_bookmarks(bm), ""]
+    if report.suggestions is not None:
+        out += markdown_suggestions(report.suggestions)
     if report.benchmark_success is not None:
         out += ["## Benchmark sessions (apart from real trials)", "",
                 "Rows per ablation variant come from each session's `benchmark.json` (machine verdicts of the "
@@ -86,12 +123,13 @@ def to_markdown(report: Report, charts: dict[str, str] | None = None) -> str:
             out += [f"![Benchmark success per task]({charts['benchmark']})", ""]
         b = report.benchmark_failure_modes
         out += [f"Failure modes over {b.failed} failed benchmark trial(s):", "", markdown_breakdown(b), ""]
-    out += ["## Trials", "", "| Session | Task | Outcome | Decided by | Failure mode | Labels | Verdicts (source) |",
-            "|:---|:---|:---|:---|:---|:---|:---|"]
+    out += ["## Trials", "", "| Session | Task | Outcome | Decided by | Failure mode | Machine suggestion | Labels | "
+            "Verdicts (source) |", "|:---|:---|:---|:---|:---|:---|:---|:---|"]
     for t in report.trials:
         name = t.session_id + (" (benchmark)" if t.benchmark else "")
         out.append("| " + " | ".join(_md_escape(s) for s in (
             name, TASK_LABELS[t.task], "success" if t.success else "failure", t.decided_by, t.failure_mode or "",
+            "" if t.suggested is None else f"{t.suggested} ({t.suggested_confidence:.2f})",
             _labels_text(t), _verdicts_text(t))) + " |")
     if report.problems:
         out += ["", "## Problems", ""] + [f"- {_md_escape(p)}" for p in report.problems]

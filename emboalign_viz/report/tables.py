@@ -8,11 +8,15 @@ has one row per variant found in their ``benchmark.json``, like the paper's "Vid
 from __future__ import annotations
 
 from collections import Counter
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
 from emboalign_viz.report.model import (
+    BOOKMARK_KEYS,
     BREAKDOWN_MODES,
+    LABELLED_SUCCESS,
     OTHER_TASK,
+    UNLABELLED,
+    BookmarkCounts,
     Cell,
     FailureBreakdown,
     SuccessRow,
@@ -72,3 +76,36 @@ def failure_breakdown(trials: Sequence[Trial]) -> FailureBreakdown:
     failed = [t for t in trials if not t.success]
     counts = Counter(t.failure_mode for t in failed)
     return FailureBreakdown(len(failed), {m: counts.get(m, 0) for m in BREAKDOWN_MODES})
+
+
+def bookmark_key(trial: Trial | None) -> str:
+    """Where a session's bookmarks are counted: the failure mode of its current human label(s).
+
+    With several annotators their majority decides (a tie is a failure, the mode is the failing
+    annotators' majority), as for the trial's outcome; a session judged a success counts under
+    ``success``; a session without a label, or a failure nobody gave a mode, under ``unlabelled``.
+    """
+    if trial is None or not trial.labels:
+        return UNLABELLED
+    return LABELLED_SUCCESS if trial.success else (trial.failure_mode or UNLABELLED)
+
+
+def bookmark_breakdown(keys: Mapping[str, str], counts: Mapping[str, int]) -> BookmarkCounts:
+    """Count bookmarks per key over the sessions in ``keys`` (session id -> `bookmark_key`).
+
+    ``counts`` is the store's bookmarks per session (`AnnotationStore.bookmark_counts`); those of
+    sessions not in ``keys`` are counted as left out.
+    """
+    per_key: Counter = Counter()
+    sessions: Counter = Counter()
+    by_session: dict[str, int] = {}
+    left_out = 0
+    for sid, n in counts.items():
+        if sid not in keys:
+            left_out += n
+            continue
+        per_key[keys[sid]] += n
+        sessions[keys[sid]] += 1
+        by_session[sid] = n
+    return BookmarkCounts({k: per_key.get(k, 0) for k in BOOKMARK_KEYS}, {k: sessions.get(k, 0) for k in BOOKMARK_KEYS},
+                          dict(sorted(by_session.items())), left_out)

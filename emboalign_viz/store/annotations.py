@@ -6,8 +6,9 @@ an author is that author's newest row, so relabelling keeps the history. Each ro
 constraint version and the pipeline parameters it was made against, so the UI can mark a label
 that predates a later edit (`AnnotationStore.is_outdated`).
 
-The format is written down in ``docs/annotations.md``. The schema version is ``PRAGMA
-user_version``; a file from a newer version is refused with a message that says to upgrade.
+The same file holds the bookmarks (``bookmarks.py``, schema version 2). The format is written down
+in ``docs/annotations.md``. The schema version is ``PRAGMA user_version``; an older file is migrated
+in place, a file from a newer version is refused with a message that says to upgrade.
 
 Connections: one per call (sqlite3 connections are cheap; this keeps the store safe to call from
 the app's thread pool and from several processes at once). WAL mode lets readers run while one
@@ -26,8 +27,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
+from emboalign_viz.store.bookmarks import BOOKMARKS_MIGRATION, BookmarksMixin
+
 DB_NAME = "annotations.sqlite"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 BUSY_TIMEOUT_S = 30.0
 
 OUTCOMES: tuple[str, ...] = ("success", "failure")
@@ -75,6 +78,7 @@ _MIGRATIONS: tuple[str, ...] = (
     CREATE TRIGGER annotations_no_delete BEFORE DELETE ON annotations
         BEGIN SELECT RAISE(ABORT, 'annotations are append-only: nothing is deleted'); END;
     """,
+    BOOKMARKS_MIGRATION,  # 1 -> 2: the bookmarks table
 )
 assert len(_MIGRATIONS) == SCHEMA_VERSION
 
@@ -178,8 +182,8 @@ def _row(row: Sequence[Any]) -> Annotation:
     return Annotation(params=params, **d)
 
 
-class AnnotationStore:
-    """The annotations of one session store (``<root>/annotations.sqlite``).
+class AnnotationStore(BookmarksMixin):
+    """The annotations and bookmarks of one session store (``<root>/annotations.sqlite``).
 
     Safe to share between threads and to open several times on the same file (other browsers,
     other processes): every call opens its own connection. Reading a store with no file yet

@@ -60,7 +60,10 @@ def test_next_step_runs_one_stage_at_a_time_and_shows_backend(make_app, server):
     assert presses == len(STAGES) - 1
     assert all(state.trial.state(s) == "done" for s in STAGES)
     assert view.stages.next_button.disabled and view.stages.all_button.disabled
-    assert app.shared._drawn.keys() >= {"kp", "grasp", "xi0", "xi_opt"}
+    assert app.shared._drawn.keys() >= {"kp", "grasp"}
+    # xi0 and xi* are drawn per browser (each toggles its own layers), with their labels.
+    assert view.scene._plan_drawn.keys() == {"xi0", "xi_opt"}
+    assert view.scene.labels.handles["xi0"].text == "xi0" and view.scene.labels.handles["xi_opt"].text == "xi*"
 
 
 def test_run_all_then_rerun_from_here(make_app):

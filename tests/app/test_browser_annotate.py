@@ -84,3 +84,51 @@ def test_label_survives_a_reload_and_two_pages_share_it(make_app, browser_contex
     _open_tab(p2, "Keypoints")
     time.sleep(0.5)
     p2.screenshot(path=str(artifacts / "keypoints-tab.png"))
+
+
+def _choose(page, label: str, option_prefix: str) -> None:
+    # A viser dropdown is a Mantine Select: open it from the input beside its label, click the option.
+    box = page.locator(f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class, 'mantine-Flex-root')]"
+                       "[1]//input").filter(visible=True).first
+    box.wait_for(timeout=5_000)
+    box.click()
+    page.get_by_role("option").filter(has_text=option_prefix).first.click()
+
+
+def test_bookmark_a_moment_and_go_back_to_it(make_app, browser_context_factory, artifacts, tmp_path):
+    app = make_app()
+    app.state.submit("all")
+    assert app.state.wait_idle(30)
+    state = app.state
+    sid = state.session.session_id
+    page = open_page(browser_context_factory(), app.url)
+    assert wait_for(lambda: len(app.views) == 1, 10)
+    view = next(iter(app.views.values()))
+    view.select_rollout(1)
+    view.time.set_frame(4)
+    _open_tab(page, "Annotate")
+    page.get_by_text("This moment: rollout 1, frame 4").first.wait_for(timeout=5_000)
+    _type(page, "Author", "alice")
+    _type(page, "Bookmark note", "the block starts to melt")
+    assert wait_for(lambda: view.annotate.bookmarks.note.value == "the block starts to melt", 5)
+    page.get_by_role("button", name="Bookmark this moment").first.click()
+    store = AnnotationStore(tmp_path / "store")
+    assert wait_for(lambda: len(store.bookmarks(sid)) == 1, 10)
+    b = store.bookmarks(sid)[0]
+    assert (b.author, b.rollout, b.frame, b.note) == ("alice", 1, 4, "the block starts to melt")
+    page.get_by_text("the block starts to melt").first.wait_for(timeout=5_000)  # listed on the page
+    # Somewhere else, then back through the bookmark: the rollout selection and the time slider follow.
+    view.select_rollout(0)
+    view.time.set_frame(0)
+    page.get_by_text("This moment: rollout 0, frame 0").first.wait_for(timeout=5_000)
+    _choose(page, "Go to bookmark", f"#{b.id} ")
+    assert wait_for(lambda: not view.annotate.bookmarks.go_button.disabled, 5)
+    page.get_by_role("button", name="Go", exact=True).first.click()
+    assert wait_for(lambda: state.client(view.client_id).frame == 4 and state.selected_rollout(view.client_id) == 1, 10)
+    page.get_by_text("This moment: rollout 1, frame 4").first.wait_for(timeout=5_000)
+    page.get_by_text(f"at bookmark #{b.id}").first.wait_for(timeout=5_000)
+    slider = page.locator("xpath=//label[normalize-space()='Frame']/ancestor::div[contains(@class, "
+                          "'mantine-Flex-root')][1]//*[@role='slider']").first
+    assert wait_for(lambda: slider.get_attribute("aria-valuenow") == "4", 5)  # the page's time slider moved
+    time.sleep(0.3)
+    page.screenshot(path=str(artifacts / "annotate-bookmark.png"))

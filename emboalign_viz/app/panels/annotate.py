@@ -5,7 +5,8 @@ author) goes into the store's SQLite file (`AnnotationStore`) at once; every bro
 redraws (the store tells its listeners "annotations" and each view redraws its panel), and a reload
 reads it back. The author is kept
 per browser; the rollout and frame follow this browser's selection and time slider unless unticked.
-A label made against an older constraint version or other parameters is marked as such.
+A label made against an older constraint version or other parameters is marked as such. The tab's
+bookmarks (a moment marked with a note, and "Go" back to it) are `BookmarksPanel` (``bookmarks.py``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from typing import Callable
 import viser
 
 from emboalign_viz.app.opening import open_state
+from emboalign_viz.app.panels.bookmarks import BookmarksPanel, Jump
+from emboalign_viz.app.panels.suggestion import SuggestionBox
 from emboalign_viz.app.state import AppState
 from emboalign_viz.store import SessionStore
 from emboalign_viz.store.annotations import (
@@ -97,10 +100,12 @@ class AnnotatePanel:
         client_id: whose rollout and frame a label concerns by default.
         notify: shows a short message to this client.
         open_session: opens another session of the store in the app (None: "Next unannotated" only names it).
+        jump: sets this browser's rollout selection and time slider, for a bookmark's "Go" (None: it only
+            says where the bookmark is).
     """
 
     def __init__(self, gui: viser.GuiApi, state: AppState, client_id: int, notify: Callable[[str], None],
-                 open_session: Callable[[Path], None] | None = None) -> None:
+                 open_session: Callable[[Path], None] | None = None, jump: Jump | None = None) -> None:
         self.state = state
         self.client_id = client_id
         self._notify_user = notify
@@ -111,6 +116,7 @@ class AnnotatePanel:
         self.folder = gui.add_folder("Label this trial", order=40)
         with self.folder:
             self.header = gui.add_markdown("")
+            self.suggestion = SuggestionBox(gui, state)
             self.author = gui.add_text("Author", "", hint="your name; kept for this browser")
             self.outcome = gui.add_dropdown("Outcome", OUTCOMES, initial_value="failure")
             self.mode = gui.add_dropdown("Failure mode", [NO_MODE] + [FAILURE_MODE_LABELS[m] for m in FAILURE_MODES],
@@ -123,6 +129,8 @@ class AnnotatePanel:
             self.note_pick = gui.add_dropdown("Earlier notes", [NONE], initial_value=NONE)
             self.save_button = gui.add_button("Save label", icon=viser.Icon.DEVICE_FLOPPY, color="green")
             self.message = gui.add_markdown("")
+        self.bookmarks = BookmarksPanel(gui, state, client_id, author=lambda: self.author.value, say=notify,
+                                        jump=jump, order=40.5)
         self.labels_folder = gui.add_folder("Labels (current, per author)", order=41)
         with self.labels_folder:
             self.table = gui.add_markdown("")
@@ -220,7 +228,9 @@ class AnnotatePanel:
         """Show this browser's rollout and frame in the inputs while "Concerns my rollout & frame" is on.
 
         With `frame_only` (the time slider moved, up to 30 times a second) only the frame is redrawn.
+        The bookmarks' "This moment" line follows either way.
         """
+        self.bookmarks.follow_view()
         if not self.follow.value:
             return
         self.frame.value = int(self.state.client(self.client_id).frame)
@@ -234,6 +244,7 @@ class AnnotatePanel:
             self.header.content = "_this session is not stored: labels need a session in a store_"
             for h in (self.save_button, self.next_button):
                 h.disabled = True
+            self.bookmarks.update()
             return
         version, params = label_context(self.state)
         self.header.content = (f"Session **{self.session.session_id}** · labels go to `{self.store.path}` · "
@@ -243,8 +254,23 @@ class AnnotatePanel:
         n = len(self.store.history(self.session.session_id))
         self.history.content = f"{n} label(s) in the history of this session (earlier ones are kept)." if n else ""
         self.verdicts.content = verdicts_markdown(list(self.session.manifest.get("verdicts", [])), current)
+        self.bookmarks.update()
         self._refresh_suggestions()
+        self._prefill(current)
         self.follow_view()
+
+    def _prefill(self, current) -> None:
+        """Pre-fill the failure mode with the machine suggestion while this author has no label of their own."""
+        tri = self.suggestion.update()
+        author = self.author.value.strip()
+        if tri is None or tri.mode is None or (author and author in current):
+            return
+        label = FAILURE_MODE_LABELS[tri.mode]
+        if self.mode.value == NO_MODE and label in self.mode.options:
+            self.outcome.value = "failure"
+            self.mode.value = label
+            self.mode.disabled = False
+            self.message.content = "_failure mode pre-filled from the machine suggestion: change it if you disagree_"
 
     def _refresh_suggestions(self) -> None:
         if self.store is None:
@@ -266,5 +292,6 @@ class AnnotatePanel:
 
     def remove(self) -> None:
         """Take the tab's folders off the page."""
+        self.bookmarks.remove()
         for f in (self.folder, self.labels_folder, self.verdicts_folder, self.next_folder):
             f.remove()

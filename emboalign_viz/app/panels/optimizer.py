@@ -1,8 +1,9 @@
 """The optimizer panel: step through the Eq. 6 solve.
 
-The objective and each constraint's cost per iteration, plotted; an iteration slider and step buttons
-(first / previous / next / last) that show the trajectory at iteration k in this browser's scene (a
-line with frames along it) and the violations at k; the solver's termination message and counts.
+The objective and each constraint's cost per iteration, plotted (each constraint in its colour of the
+3D view's legend); an iteration slider and step buttons (first / previous / next / last) that show the
+trajectory at iteration k in this browser's scene (a line with frames along it, the "Optimizer iterate"
+layer, which they turn on) and the violations at k; the solver's termination message and counts.
 """
 
 from __future__ import annotations
@@ -12,14 +13,16 @@ import threading
 import numpy as np
 import viser
 
+from emboalign_viz.app.panels.labels import PRIORITY
+from emboalign_viz.app.panels.layers import CONSTRAINT_PALETTE, ITERATE_RGB
 from emboalign_viz.app.program_edits import iterate_poses, trajectory_values
 from emboalign_viz.app.state import AppState
 from pipeline.core.geometry import matrix_to_quat_wxyz
 from pipeline.core.types import OptimizeResult, Trajectory
 from pipeline.selection.eq5 import format_runs
 
-ITERATE_COLOR = (220, 0, 220)
-PALETTE = ("#d62728", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
+ITERATE_COLOR = ITERATE_RGB
+PALETTE = CONSTRAINT_PALETTE  # the colours of the violation marks in the 3D view, by constraint order
 X_NOT_TIME = {"x": {"time": False}}  # uPlot reads x as unix time unless told
 
 
@@ -78,10 +81,12 @@ class OptimizerPanel:
         state: the app store.
         client_id: whose iteration this is.
         prefix: the client's scene subtree.
+        overlays: the client's `ClientScene`: its "Optimizer iterate" layer shows the iterate, its
+            labels place the iterate's label.
     """
 
     def __init__(self, gui: viser.GuiApi, scene: viser.SceneApi, state: AppState, client_id: int,
-                 prefix: str) -> None:
+                 prefix: str, *, overlays) -> None:
         self.gui = gui
         self.scene_api = scene
         self.state = state
@@ -94,7 +99,8 @@ class OptimizerPanel:
         self._values: dict[int, np.ndarray] = {}
         self.line = None
         self.frames = None
-        self.label = None
+        self._layers = overlays.layers
+        self._labels = overlays.labels
         self.folder = gui.add_folder("Optimization", order=40)
         with self.folder:
             self.empty = gui.add_markdown("_the Optimize stage has not run_")
@@ -104,7 +110,7 @@ class OptimizerPanel:
             self.prev_button = gui.add_button("Previous", icon=viser.Icon.PLAYER_TRACK_PREV, visible=False)
             self.next_button = gui.add_button("Next", icon=viser.Icon.PLAYER_TRACK_NEXT, visible=False)
             self.last_button = gui.add_button("Last", icon=viser.Icon.PLAYER_SKIP_FORWARD, visible=False)
-            self.show = gui.add_checkbox("Show iterate in the scene", initial_value=True, visible=False)
+            self.show = gui.add_checkbox("Show iterate in the scene", initial_value=False, visible=False)
             self.violations = gui.add_markdown("", visible=False)
             self.objective_plot = gui.add_uplot((np.arange(2.0), np.zeros(2)), ({"label": "iteration"},
                                                 {"label": "objective"}), title="objective per iteration",
@@ -117,8 +123,14 @@ class OptimizerPanel:
         self.prev_button.on_click(lambda _: self.set_iteration(self.k - 1))
         self.next_button.on_click(lambda _: self.set_iteration(self.k + 1))
         self.last_button.on_click(lambda _: self.set_iteration(self.count - 1))
-        self.show.on_update(lambda _: self._draw_iterate())
+        self._layers.bind("iterates", self.show)
+        self._layers.on_change(lambda key: self._draw_iterate() if key == "iterates" else None)
         self.update()
+
+    @property
+    def label(self):
+        """The iterate's label in the scene (None while it is not shown)."""
+        return self._labels.handles.get("iterate")
 
     @property
     def count(self) -> int:
@@ -182,11 +194,15 @@ class OptimizerPanel:
                     old.remove()
 
     def set_iteration(self, k: int) -> None:
-        """Show iterate k (clipped to the trace) in the scene and its violations."""
+        """Show iterate k (clipped to the trace) in the scene and its violations.
+
+        Stepping through the iterates asks to see them, so the "Optimizer iterate" layer turns on.
+        """
         with self._lock:
             if self._result is None:
                 return
             self.k = int(np.clip(k, 0, self.count - 1))
+            self._layers.set("iterates", True)
             self._updating = True
             try:
                 self.slider.value = self.k
@@ -224,49 +240,48 @@ class OptimizerPanel:
         self._draw_iterate()
 
     def _draw_iterate(self) -> None:
-        poses = self.iterate_trajectory()
-        if poses is None or not self.show.value:
-            self._hide_iterate()
-            return
-        pos = poses[:, :3, 3].astype(np.float32)
-        seg = np.stack([pos[:-1], pos[1:]], axis=1)
-        step = max(1, len(poses) // 12)
-        sub = poses[::step]
-        wxyzs = np.stack([matrix_to_quat_wxyz(m[:3, :3]) for m in sub]).astype(np.float32)
-        if self.line is None:
-            self.line = self.scene_api.add_line_segments(f"{self.prefix}/opt_iterate/line", points=seg,
-                                                         colors=ITERATE_COLOR, thickness=3.0,
-                                                         thickness_units="screen")
-            self.frames = self.scene_api.add_batched_axes(f"{self.prefix}/opt_iterate/frames",
-                                                          batched_wxyzs=wxyzs, batched_positions=sub[:, :3, 3],
-                                                          axes_length=0.02, axes_radius=0.0012)
-            self.label = self.scene_api.add_label(f"{self.prefix}/opt_iterate/label", f"iterate {self.k}",
-                                                  position=tuple(pos[-1] + np.array([0, 0, 0.035])))
-        else:
-            self.line.points = seg
-            if self.frames.batched_positions.shape[0] != len(sub):
-                self.frames.remove()
+        with self._lock:
+            poses = self.iterate_trajectory()
+            if poses is None or not self._layers.shown("iterates"):
+                self._hide_iterate()
+                return
+            pos = poses[:, :3, 3].astype(np.float32)
+            seg = np.stack([pos[:-1], pos[1:]], axis=1)
+            step = max(1, len(poses) // 12)
+            sub = poses[::step]
+            wxyzs = np.stack([matrix_to_quat_wxyz(m[:3, :3]) for m in sub]).astype(np.float32)
+            if self.line is None:
+                self.line = self.scene_api.add_line_segments(f"{self.prefix}/opt_iterate/line", points=seg,
+                                                             colors=ITERATE_COLOR, thickness=3.0,
+                                                             thickness_units="screen")
+            else:
+                self.line.points = seg
+            if self.frames is None or self.frames.batched_positions.shape[0] != len(sub):
+                if self.frames is not None:
+                    self.frames.remove()
                 self.frames = self.scene_api.add_batched_axes(f"{self.prefix}/opt_iterate/frames",
-                                                              batched_wxyzs=wxyzs,
-                                                              batched_positions=sub[:, :3, 3],
+                                                              batched_wxyzs=wxyzs, batched_positions=sub[:, :3, 3],
                                                               axes_length=0.02, axes_radius=0.0012)
             else:
                 self.frames.batched_wxyzs = wxyzs
                 self.frames.batched_positions = sub[:, :3, 3].astype(np.float32)
-            self.label.text = f"iterate {self.k}"
-            self.label.position = tuple(pos[-1] + np.array([0, 0, 0.035]))
-        for h in (self.line, self.frames, self.label):
-            h.visible = True
+            for h in (self.line, self.frames):
+                h.visible = True
+            self._labels.set("iterate", f"iterate {self.k}", pos[-1], PRIORITY["iterate"])
+            self._labels.place()
 
     def _hide_iterate(self) -> None:
-        for h in (self.line, self.frames, self.label):
+        for h in (self.line, self.frames):
             if h is not None:
                 h.visible = False
+        if "iterate" in self._labels.placed:
+            self._labels.clear("iterate")
+            self._labels.place()
 
     def remove(self) -> None:
         """Take the tab and its scene objects off the page."""
         self.folder.remove()
-        for h in (self.line, self.frames, self.label):
+        for h in (self.line, self.frames):
             if h is not None:
                 try:
                     h.remove()

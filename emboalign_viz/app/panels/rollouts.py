@@ -14,7 +14,9 @@ import cv2
 import numpy as np
 import viser
 
+from emboalign_viz.app.panels.why import WhyPanel, badge
 from emboalign_viz.app.state import AppState
+from emboalign_viz.review.live import ExplainCache
 from pipeline.core.types import Grasp, RolloutCost, Track2D, Track3D
 from pipeline.retarget.rigid import retarget
 from pipeline.selection.eq5 import format_runs
@@ -109,15 +111,19 @@ def draw_tracks(frame: np.ndarray, track: Track2D | None, t: int, *, highlight: 
     return img[..., ::-1].copy()
 
 
-def gallery_image(frames: list[np.ndarray], rows: list[RolloutRow], t: int, selected: int | None) -> np.ndarray:
-    """Thumbnails of every rollout at frame t, in rank order, bordered by decision colour."""
+def gallery_image(frames: list[np.ndarray], rows: list[RolloutRow], t: int, selected: int | None,
+                  badges: dict[int, str] | None = None) -> np.ndarray:
+    """Thumbnails of every rollout at frame t, in rank order, bordered by decision colour; under each, its
+    index, rank and decision, and (`badges`) what would change the decision."""
+    badges = badges or {}
+    lab_h = 28 if badges else 16
     if not frames:
         return np.zeros((8, 8, 3), np.uint8)
     h0, w0 = frames[0].shape[1:3]
     th = int(round(THUMB_W * h0 / w0))
     cols = min(GALLERY_COLUMNS, len(rows))
     nrows = (len(rows) + cols - 1) // cols
-    out = np.full((nrows * (th + 18), cols * (THUMB_W + 4), 3), 255, np.uint8)
+    out = np.full((nrows * (th + lab_h + 2), cols * (THUMB_W + 4), 3), 255, np.uint8)
     for j, row in enumerate(rows):
         r, c = divmod(j, cols)
         clip = frames[row.rollout]
@@ -126,15 +132,18 @@ def gallery_image(frames: list[np.ndarray], rows: list[RolloutRow], t: int, sele
         color = STATUS_BGR.get(row.status, (120, 120, 120))
         bw = 4 if row.rollout == selected else 2
         cv2.rectangle(thumb, (0, 0), (THUMB_W - 1, th - 1), (0, 0, 0) if row.rollout == selected else color, bw)
-        y, x = r * (th + 18), c * (THUMB_W + 4) + 2
+        y, x = r * (th + lab_h + 2), c * (THUMB_W + 4) + 2
         out[y:y + th, x:x + THUMB_W] = thumb[..., ::-1]
         text = f"#{row.rollout} {row.status[:3]}"
         if row.rank is not None:
             text = f"#{row.rollout} r{row.rank} {row.status[:3]}"
-        label = np.full((16, THUMB_W, 3), 255, np.uint8)
+        label = np.full((lab_h, THUMB_W, 3), 255, np.uint8)
         cv2.putText(label, text, (2, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, STATUS_RGB.get(row.status, (0, 0, 0)),
                     1, cv2.LINE_AA)
-        out[y + th:y + th + 16, x:x + THUMB_W] = label
+        if badges.get(row.rollout):
+            cv2.putText(label, badges[row.rollout][:18], (2, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.34, (70, 70, 70), 1,
+                        cv2.LINE_AA)
+        out[y + th:y + th + lab_h, x:x + THUMB_W] = label
     return out
 
 
@@ -230,7 +239,7 @@ class RolloutsPanel:
     """
 
     def __init__(self, gui: viser.GuiApi, state: AppState, client_id: int,
-                 on_select: Callable[[int], None]) -> None:
+                 on_select: Callable[[int], None], notify: Callable[[str], None] | None = None) -> None:
         self.state = state
         self.client_id = client_id
         self._on_select = on_select
@@ -253,6 +262,9 @@ class RolloutsPanel:
             self.residual = gui.add_image(np.zeros((8, 8, 3), np.uint8), label="depth-fit residual |αD̂+β − D|",
                                           visible=False)
             self.residual_text = gui.add_markdown("", visible=False)
+        self.explain_cache = ExplainCache()
+        self.badges: dict[int, str] = {}
+        self.why = WhyPanel(gui, state, client_id, notify or (lambda _m: None), self.explain_cache)
         self.select.on_update(self._picked)
 
     def _picked(self, _event) -> None:
@@ -270,6 +282,7 @@ class RolloutsPanel:
         """Redraw everything that depends on the session data (after a stage ran)."""
         self._rows = rollout_rows(self.state)
         self._rigid.clear()
+        self.badges = self._badges()
         has = bool(self._rows)
         self.empty.visible = not has
         for h in (self.gallery, self.summary, self.select, self.decision, self.frame_image):
@@ -304,6 +317,7 @@ class RolloutsPanel:
         cost = self._cost(i)
         self.decision.content = decision_markdown(row, cost)
         self._draw_residual(i)
+        self.why.update()
         self.redraw_frame()
 
     def redraw_frame(self) -> None:
@@ -315,7 +329,7 @@ class RolloutsPanel:
         i = self.state.selected_rollout(self.client_id)
         t = cs.frame
         frames = [r.frames for r in rs.rollouts]
-        self.gallery.image = gallery_image(frames, self._rows, t, i)
+        self.gallery.image = gallery_image(frames, self._rows, t, i, self.badges)
         if i is None:
             return
         tr2 = self._track2d(i)
@@ -342,6 +356,13 @@ class RolloutsPanel:
         self.residual_text.visible = True
 
     # ---- data lookups --------------------------------------------------------------------------
+
+    def _badges(self) -> dict[int, str]:
+        try:
+            ex = self.explain_cache.get(self.state.trial)
+        except Exception:  # the Why folder says what went wrong; the gallery just shows no badges
+            return {}
+        return {} if ex is None else {w.rollout: badge(w) for w in ex.rollouts}
 
     def _cost(self, i: int | None) -> RolloutCost | None:
         sel = self.state.output("selection")
@@ -379,3 +400,4 @@ class RolloutsPanel:
         """Take the tab's folders off the page."""
         self.folder.remove()
         self.evidence_folder.remove()
+        self.why.remove()

@@ -1,10 +1,9 @@
 """The 3D scene and the time controls.
 
 `SharedScene` owns what every browser sees the same: the observation's point cloud (loaded once),
-the keypoints with their indices, the grasp, xi0 and xi* with frames along them. `ClientScene` owns one
-browser's overlays under its own subtree: the selected rollout's 3D keypoint tracks, the keypoints and
-the gripper at the current frame. `TimeControls` is the one time slider that drives the gallery, the
-overlays and the scene, with play / pause, speed and keyboard shortcuts.
+the keypoints and the grasp. `client_scene.ClientScene` owns one browser's overlays, layer by layer.
+`TimeControls` is the one time slider that drives the gallery, the overlays and the scene, with
+play / pause, speed and keyboard shortcuts.
 """
 
 from __future__ import annotations
@@ -14,16 +13,16 @@ from typing import Callable
 import numpy as np
 import viser
 
+from emboalign_viz.app.panels.layers import KEYPOINTS_RGB
 from emboalign_viz.app.state import SPEEDS, AppState
 from pipeline.core.geometry import matrix_to_quat_wxyz
-from pipeline.core.types import Keypoints, Observation, Trajectory
+from pipeline.core.types import Keypoints, Observation
 
 CLOUD = "/obs/cloud"
 KEYPOINTS = "/obs/keypoints"
 GRASP = "/plan/grasp"
-XI0 = "/plan/xi0"
-XI_OPT = "/plan/xi_opt"
 GRIPPER_SIZE = (0.085, 0.02, 0.05)  # opening, finger thickness, finger length (m)
+WORKSPACE_MARGIN = 2.5  # the default view's half-height at the keypoints, in keypoint-spread radii
 
 # Shortcuts: (label, hotkey, description). Shown in the help overlay.
 SHORTCUTS: tuple[tuple[str, str, str], ...] = (
@@ -60,17 +59,28 @@ def observation_cloud(obs: Observation) -> tuple[np.ndarray, np.ndarray]:
     return pts.astype(np.float32), colors
 
 
-def workspace_camera(obs: Observation, kp: Keypoints | None) -> tuple[np.ndarray, np.ndarray]:
-    """(position, look_at) of a viewer camera that sees the workspace: behind the observing camera."""
+def workspace_camera(obs: Observation, kp: Keypoints | None,
+                     fov: float = np.deg2rad(75.0)) -> tuple[np.ndarray, np.ndarray]:
+    """(position, look_at) of a viewer camera that sees the workspace from the observing camera's side.
+
+    With keypoints it looks at their centre from the observing camera's direction, near enough that
+    they fill the middle of a view of vertical field of view `fov` (never farther than 1.25 times the
+    observing camera's distance); without, it stands 1.25 times as far as the observing camera from
+    the middle of the observation's cloud.
+    """
     T = np.asarray(obs.camera.T_world_cam)
-    if kp is not None and kp.count:
-        target = np.nanmean(kp.xyz, axis=0)
-    else:
-        pts, _ = observation_cloud(obs)
-        target = np.median(pts, axis=0) if len(pts) else T[:3, 3] + T[:3, 2]
     cam = T[:3, 3]
-    position = target + 1.25 * (cam - target)
-    return position, target
+    xyz = None if kp is None or not kp.count else kp.xyz[np.isfinite(kp.xyz).all(axis=1)]
+    if xyz is not None and len(xyz):
+        target = xyz.mean(axis=0)
+        away = cam - target
+        far = float(np.linalg.norm(away))
+        radius = max(float(np.max(np.linalg.norm(xyz - target, axis=1))), 0.05)
+        d = min(WORKSPACE_MARGIN * radius / np.tan(fov / 2), 1.25 * far)
+        return target + away / far * d, target
+    pts, _ = observation_cloud(obs)
+    target = np.median(pts, axis=0) if len(pts) else cam + T[:3, 2]
+    return target + 1.25 * (cam - target), target
 
 
 def gripper_segments(T_world_ee: np.ndarray, width: float = GRIPPER_SIZE[0]) -> np.ndarray:
@@ -90,13 +100,20 @@ def _wxyz_pos(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class SharedScene:
-    """Scene content that is session data, shown to every browser (viser replays it to late joiners)."""
+    """Scene content that is session data, shown to every browser (viser replays it to late joiners).
+
+    The observation's point cloud (sent once per observation), the keypoints and the grasp. What a
+    browser may toggle on its own (tracks, xi0, xi*, labels) is drawn per browser by `ClientScene`;
+    the cloud is too big to send to each, so its visibility is one setting for all browsers.
+    """
 
     def __init__(self, server: viser.ViserServer, state: AppState) -> None:
         self.server = server
         self.state = state
         self.cloud = None
+        self.cloud_visible = True
         self._cloud_key: int | None = None
+        self._framed: tuple[int, bool] | None = None
         self._handles: dict[str, object] = {}
         self._drawn: dict[str, int] = {}
         server.scene.set_up_direction("+z")
@@ -111,18 +128,25 @@ class SharedScene:
             if obs is not None and self._cloud_key != id(obs):
                 pts, colors = observation_cloud(obs)
                 self.cloud = scene.add_point_cloud(CLOUD, points=pts, colors=colors, point_size=0.003,
-                                                   precision="float32")
+                                                   precision="float32", visible=self.cloud_visible)
                 self._cloud_key = id(obs)
-                pos, look = workspace_camera(obs, kp)
+                self._framed = None
+            # The view frames the workspace once per observation, and again when its keypoints first come.
+            framing = None if obs is None else (id(obs), kp is not None)
+            if framing is not None and framing != self._framed:
+                pos, look = workspace_camera(obs, kp, self.server.initial_camera.fov)
                 self.server.initial_camera.position = tuple(pos)
                 self.server.initial_camera.look_at = tuple(look)
                 self.server.initial_camera.up = (0.0, 0.0, 1.0)
+                self._framed = framing
             self._draw("kp", kp, self._keypoints)
             self._draw("grasp", st.output("grasp"), self._grasp)
-            self._draw("xi0", st.output("retarget"), lambda t: self._trajectory(XI0, t, (40, 120, 255)))
-            opt = st.output("optimize")
-            self._draw("xi_opt", None if opt is None else opt.trajectory,
-                       lambda t: self._trajectory(XI_OPT, t, (255, 140, 0)))
+
+    def set_cloud_visible(self, visible: bool) -> None:
+        """Show or hide the observation's point cloud, in every browser."""
+        self.cloud_visible = bool(visible)
+        if self.cloud is not None:
+            self.cloud.visible = self.cloud_visible
 
     def _draw(self, key: str, output, draw) -> None:
         """Draw `output` under `key` once per output object; remove the key's nodes when it is gone."""
@@ -143,16 +167,11 @@ class SharedScene:
         self._handles[key] = handle
 
     def _keypoints(self, kp: Keypoints) -> None:
+        # Their numbers are labels of each browser (`ClientScene`), placed clear of each other.
         scene = self.server.scene
         self._put("kp:points", scene.add_point_cloud(KEYPOINTS, points=kp.xyz.astype(np.float32),
-                                                     colors=(255, 40, 200), point_size=0.012,
+                                                     colors=KEYPOINTS_RGB, point_size=0.012,
                                                      point_shape="circle", precision="float32"))
-        for k in range(kp.count):
-            self._put(f"kp:label{k}", scene.add_label(f"{KEYPOINTS}/label_{k}", str(k),
-                                                     position=tuple(kp.xyz[k] + np.array([0, 0, 0.015]))))
-        stale = [n for n in self._handles if n.startswith("kp:label") and int(n[8:]) >= kp.count]
-        for n in stale:
-            self._handles.pop(n).remove()
 
     def _grasp(self, grasp) -> None:
         scene = self.server.scene
@@ -162,127 +181,6 @@ class SharedScene:
         seg = gripper_segments(grasp.T_world_grasp, max(grasp.width, 0.02))
         self._put("grasp:gripper", scene.add_line_segments(f"{GRASP}_gripper", points=seg, colors=(20, 20, 20),
                                                            thickness=3.0, thickness_units="screen"))
-
-    def _trajectory(self, name: str, traj: Trajectory, color: tuple[int, int, int]) -> None:
-        scene = self.server.scene
-        key = "xi0" if name == XI0 else "xi_opt"
-        T = np.asarray(traj.T_world_ee)
-        pos = T[:, :3, 3]
-        self._put(f"{key}:line", scene.add_spline_catmull_rom(f"{name}/line", points=pos, color=color,
-                                                               thickness=3.0, thickness_units="screen"))
-        step = max(1, len(T) // 12)
-        sub = T[::step]
-        wxyzs = np.stack([matrix_to_quat_wxyz(m[:3, :3]) for m in sub])
-        self._put(f"{key}:frames", scene.add_batched_axes(f"{name}/frames", batched_wxyzs=wxyzs,
-                                                          batched_positions=sub[:, :3, 3], axes_length=0.025,
-                                                          axes_radius=0.0015))
-        self._put(f"{key}:label", scene.add_label(f"{name}/label", "xi0" if key == "xi0" else "xi*",
-                                                  position=tuple(pos[-1] + np.array([0, 0, 0.02]))))
-
-
-class ClientScene:
-    """One browser's overlays: the selected rollout's 3D tracks and where everything is at frame t."""
-
-    def __init__(self, scene: viser.SceneApi, state: AppState, client_id: int, prefix: str) -> None:
-        self.scene = scene
-        self.state = state
-        self.client_id = client_id
-        self.prefix = prefix
-        self.tracks = None
-        self.now = None
-        self.gripper = None
-        self.gripper_frame = None
-        self._rollout: int | None = None
-
-    def update(self) -> None:
-        """The selected rollout changed (or its data did): redraw its tracks, then the frame."""
-        i = self.state.selected_rollout(self.client_id)
-        lifted = self.state.trial.outputs.get("depth")
-        tr3 = None if lifted is None or i is None else lifted.get(i)
-        self._rollout = i if tr3 is not None else None
-        if tr3 is None:
-            for h in (self.tracks, self.now):
-                if h is not None:
-                    h.visible = False
-        else:
-            xyz = np.asarray(tr3.xyz, dtype=np.float64)
-            seg = np.stack([xyz[:-1], xyz[1:]], axis=2).reshape(-1, 2, 3)  # (T-1)*K segments
-            ok = np.isfinite(seg).all(axis=(1, 2))
-            colors = np.tile(np.array([[0, 200, 255]], np.uint8), (len(seg), 1))
-            bad = self._violating_mask(i, xyz.shape[0])
-            if bad is not None:
-                per_seg = np.repeat(bad[1:], xyz.shape[1])
-                colors[per_seg] = (255, 30, 30)
-            colors = np.repeat(colors[:, None, :], 2, axis=1)
-            self.tracks = self.scene.add_line_segments(f"{self.prefix}/tracks", points=seg[ok].astype(np.float32),
-                                                       colors=colors[ok], thickness=2.0, thickness_units="screen")
-        self.redraw_frame()
-
-    def _violating_mask(self, i: int, T: int) -> np.ndarray | None:
-        sel = self.state.output("selection")
-        cost = None if sel is None else sel.cost(i)
-        if cost is None:
-            return None
-        mask = np.zeros(T, bool)
-        for v in cost.violations:
-            for t in v.timesteps:
-                if 0 <= t < T:
-                    mask[t] = True
-        return mask
-
-    def redraw_frame(self) -> None:
-        """Move the frame-following overlays to the client's current frame."""
-        t = self.state.client(self.client_id).frame
-        lifted = self.state.trial.outputs.get("depth")
-        tr3 = None if lifted is None or self._rollout is None else lifted.get(self._rollout)
-        if tr3 is not None:
-            tt = int(np.clip(t, 0, tr3.xyz.shape[0] - 1))
-            p = np.asarray(tr3.xyz[tt], dtype=np.float32)
-            ok = np.isfinite(p).all(axis=1)
-            bad = self._violating_mask(self._rollout, tr3.xyz.shape[0])
-            color = (255, 30, 30) if bad is not None and bad[tt] else (0, 200, 255)
-            if self.now is None:
-                self.now = self.scene.add_point_cloud(f"{self.prefix}/now", points=p[ok], colors=color,
-                                                      point_size=0.014, point_shape="circle", precision="float32")
-            else:
-                self.now.points = p[ok]
-                self.now.colors = np.tile(np.array(color, np.uint8), (int(ok.sum()), 1))
-                self.now.visible = True
-        traj = self._trajectory()
-        if traj is not None:
-            T = np.asarray(traj.T_world_ee)
-            tt = int(np.clip(t, 0, len(T) - 1))
-            grasp = self.state.output("grasp")
-            width = max(grasp.width, 0.02) if grasp is not None else GRIPPER_SIZE[0]
-            seg = gripper_segments(T[tt], width)
-            wxyz, pos = _wxyz_pos(T[tt])
-            if self.gripper is None:
-                self.gripper = self.scene.add_line_segments(f"{self.prefix}/gripper", points=seg,
-                                                            colors=(255, 140, 0), thickness=4.0, thickness_units="screen")
-                self.gripper_frame = self.scene.add_frame(f"{self.prefix}/gripper_frame", wxyz=tuple(wxyz),
-                                                          position=tuple(pos), axes_length=0.04, axes_radius=0.002)
-            else:
-                self.gripper.points = seg
-                self.gripper_frame.wxyz = tuple(wxyz)
-                self.gripper_frame.position = tuple(pos)
-                self.gripper.visible = self.gripper_frame.visible = True
-        elif self.gripper is not None:
-            self.gripper.visible = self.gripper_frame.visible = False
-
-    def _trajectory(self) -> Trajectory | None:
-        opt = self.state.output("optimize")
-        if opt is not None:
-            return opt.trajectory
-        return self.state.output("retarget")
-
-    def remove(self) -> None:
-        """Take this browser's scene objects off the scene."""
-        for h in (self.tracks, self.now, self.gripper, self.gripper_frame):
-            if h is not None:
-                try:
-                    h.remove()
-                except Exception:
-                    pass
 
 
 class TimeControls:

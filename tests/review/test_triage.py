@@ -1,0 +1,151 @@
+"""Triage: each rule on a trial built to show one cause (the bench's injections on a small trial), the
+embedded programs' docstrings naming what they read, and `emboalign-viz triage` on stored sessions."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from emboalign_viz.bench.triage import RadialWarpDepth, _stored, inject, wrong_keypoint_program
+from emboalign_viz.review.signals import grasp_hold, program_refs
+from emboalign_viz.review.triage import _depth_rules, _retarget_rules, _video_rules, triage
+from pipeline.core.config import TASKS, PipelineConfig
+from pipeline.graph.trial import Trial
+
+SMALL = dict(n_rollouts=6, n_frames=24)
+
+
+@pytest.fixture(scope="module")
+def base():
+    from pipeline.sim import make_world
+
+    cfg = PipelineConfig(task="stack", seed=0, **SMALL)
+    t = Trial(cfg, world=make_world("stack", 0, cfg.width, cfg.height))
+    t.run_all()
+    yield t
+    t.close()
+
+
+def _modes(evidence):
+    return {e.mode for e in evidence}
+
+
+def test_depth_rule_fires_on_depth_beyond_affine_and_not_on_the_clean_trial(base):
+    clean = _depth_rules(_stored(base, "clean"))
+    assert max((e.score for e in clean), default=0.0) < 0.3
+    t = Trial(base.config, world=base.world)
+    try:
+        t.sim_private = base.sim_private
+        t.backends.depth = RadialWarpDepth(t.backends.depth, a=0.08, drift=0.10)
+        t.run_all(until="selection")
+        ev = _depth_rules(_stored(t, "warped"))
+    finally:
+        t.close()
+    assert ev and max(e.score for e in ev) >= 0.5, [e.text for e in ev]
+    assert all(e.mode == "depth-estimation" and e.stage == "depth" for e in ev)
+    assert any("cm" in e.text for e in ev)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_embedded_programs_name_every_object_they_read(task):
+    from pipeline.sim import make_world
+
+    cfg = PipelineConfig(task=task, seed=5, **SMALL)
+    with Trial(cfg, world=make_world(task, 5, cfg.width, cfg.height)) as t:
+        t.run_all(until="constraints")
+        refs = program_refs(t.program, t.outputs["keypoints"], t.outputs["observation"].instance_names)
+        assert refs and all(r.reads for r in refs)
+        assert [r.constraint for r in refs if r.unnamed_reads or r.background_reads or r.odd_in_group] == []
+        rng = np.random.default_rng(0)
+        src, name, k, k2 = wrong_keypoint_program(t.program.source, t.program, t.outputs["keypoints"],
+                                                  t.outputs["observation"].instance_names, rng)
+        t.set_program(src)
+        bad = {r.constraint: r for r in program_refs(t.program, t.outputs["keypoints"],
+                                                     t.outputs["observation"].instance_names)}
+        r = bad[name]
+        flagged = k2 in r.unnamed_reads + r.background_reads or any(k2 == k for k, _ in r.odd_in_group)
+        named = t.outputs["keypoints"].object_names[k2] in r.named_objects
+        assert k2 in r.reads and (flagged or named)  # flagged, unless its docstring names that object too
+
+
+def test_referring_injection_is_triaged_as_keypoint_referring(base):
+    t, what = inject(base, "referring", np.random.default_rng(1))
+    try:
+        tri = triage(_stored(t, "referring"))
+    finally:
+        t.close()
+    assert "reads keypoint" in what
+    if tri.outcome == "success":
+        pytest.skip(f"the wrong keypoint did not make this trial fail ({what})")
+    assert tri.mode == "vlm-keypoint-referring", (what, tri.summary, tri.scores)
+    assert tri.evidence[0].keypoints and tri.evidence[0].stage == "constraints"
+
+
+def test_grasp_rule_measures_the_offset_it_was_given(base):
+    from dataclasses import replace
+
+    g, obs = base.outputs["grasp"], base.outputs["observation"]
+    off, lo, hi, n = grasp_hold(g, obs)
+    assert off < 0.01 and lo < 0 < hi and n > 20  # the sampler's grasp closes on the object's middle
+    T = np.array(g.T_world_grasp)
+    T[:3, 3] += 0.03 * T[:3, 0]
+    off2, *_ = grasp_hold(replace(g, T_world_grasp=T), obs)
+    assert off2 == pytest.approx(0.03 + off, abs=0.012)
+    moved = dict(_stored(base, "moved").outputs)
+    moved["grasp"] = replace(g, T_world_grasp=T)
+    from emboalign_viz.review.stored import StoredTrial
+
+    st = StoredTrial(**{**_stored(base, "moved").__dict__, "outputs": moved})
+    ev = _retarget_rules(st, "failure", 0.0)
+    assert any(e.stage == "grasp" and e.score >= 0.6 for e in ev)
+    assert not any(e.stage == "grasp" for e in _retarget_rules(_stored(base, "clean"), "failure", 0.0))
+
+
+def test_defect_forced_through_selection_is_blamed_on_the_video(base):
+    t, what = inject(base, "defect", np.random.default_rng(2))
+    try:
+        st = _stored(t, "defect")
+        ev = _video_rules(st, {}, 0.0)
+        tri = triage(st)
+    finally:
+        t.close()
+    assert "forced through selection" in what
+    assert any(e.stage == "selection" and "does not do the task" in e.text for e in ev) or \
+        any("moves" in e.text for e in ev)
+    if tri.outcome != "success":
+        assert tri.mode == "video-generation-quality", (what, tri.summary, tri.scores)
+
+
+def test_a_successful_trial_is_not_triaged(base):
+    tri = triage(_stored(base, "clean"))
+    if tri.outcome == "success":
+        assert tri.mode is None and tri.evidence == () and tri.confidence == 1.0
+    else:
+        assert tri.mode is not None and 0 < tri.confidence <= 1 and tri.evidence
+
+
+def test_triage_cli_on_a_session_and_a_store(tmp_path, capsys):
+    from emboalign_viz.cli.main import main
+    from emboalign_viz.runner import run_headless
+
+    cfg = PipelineConfig(task="stack", seed=0, **SMALL)
+    run_headless(replace_eps(cfg, 1e-9), store=tmp_path, rerun=False)  # accepts nothing
+    run_headless(cfg, store=tmp_path, rerun=False)
+    assert main(["triage", str(tmp_path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = {r["session"]: r for r in out["sessions"]}
+    assert len(rows) == 2
+    nothing = [r for r in rows.values() if r["outcome"] == "nothing-accepted"]
+    assert len(nothing) == 1 and nothing[0]["mode"] in ("video-generation-quality", "vlm-keypoint-referring")
+    assert nothing[0]["evidence"] and nothing[0]["evidence"][0]["stage"]
+    one = next(iter(rows.values()))["session"]
+    assert main(["triage", str(tmp_path / one)]) == 0
+    assert one in capsys.readouterr().out
+
+
+def replace_eps(cfg, eps):
+    from dataclasses import replace
+
+    return replace(cfg, eps=eps)
