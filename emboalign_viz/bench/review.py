@@ -21,6 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from emboalign_viz.review import explain, load_stored
+from emboalign_viz.review.triage import TRIAGE_STAGES, triage
+from emboalign_viz.runner import run_headless
+from pipeline.core.config import PipelineConfig
+
 TARGETS = {"explain_ms": 100.0, "badges_ms": 50.0, "triage_100_s": 10.0}
 
 
@@ -35,13 +40,8 @@ def _median_ms(fn, n: int) -> float:
 
 def bench_review(n_rollouts: int = 16, n_frames: int = 48, copies: int = 100) -> dict[str, Any]:
     """Run the benchmark; figures in milliseconds / seconds with their targets."""
-    from emboalign_viz.app.panels.rollouts import RolloutRow, gallery_image
-    from emboalign_viz.app.panels.why import badge
-    from emboalign_viz.cli.review import TRIAGE_STAGES
-    from emboalign_viz.review.triage import triage
-    from emboalign_viz.review import explain, load_stored
-    from emboalign_viz.runner import run_headless
-    from pipeline.core.config import PipelineConfig
+    from emboalign_viz.app.panels.rollouts import RolloutRow, gallery_image  # heavy: the app's panels load viser
+    from emboalign_viz.app.panels.why import badge  # heavy: viser, as above
 
     root = Path(tempfile.mkdtemp(prefix="bench-review-"))
     try:

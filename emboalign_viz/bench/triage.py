@@ -113,7 +113,7 @@ def _stored(trial, label: str) -> StoredTrial:
 
 
 def _from_base(base, config):
-    from pipeline.graph.trial import Trial
+    from pipeline.graph.trial import Trial  # heavy: the stage graph loads pipeline.sim (open3d)
 
     t = Trial(config, world=base.world)
     t.sim_private = base.sim_private
@@ -191,8 +191,8 @@ def inject(base, cause: str, rng) -> tuple[Any, str]:
 def bench_triage(tasks: tuple[str, ...] = TASKS, seeds: tuple[int, ...] = tuple(range(200, 210)), bases: int = 12,
                  quiet: bool = False) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); the JSON has `agreement` and `confusion`."""
-    from pipeline.graph.trial import Trial
-    from pipeline.sim import make_world
+    from pipeline.graph.trial import Trial  # heavy: the stage graph loads pipeline.sim (open3d)
+    from pipeline.sim import make_world  # heavy: open3d
 
     progress = TerminalProgress(quiet=quiet)
     t0 = time.perf_counter()

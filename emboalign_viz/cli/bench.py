@@ -13,7 +13,9 @@ from emboalign_viz.bench.tasks import (
     bench_tasks,
     format_bench_tasks,
 )
+from emboalign_viz.bench.review import bench_review, format_bench_review
 from emboalign_viz.bench.tracking import bench_tracking, format_bench_tracking
+from emboalign_viz.bench.triage import bench_triage, format_bench_triage
 from emboalign_viz.bench.viewer import bench_viewer
 from emboalign_viz.cli.common import UsageError, print_json
 from pipeline.core.config import TASKS
@@ -57,6 +59,15 @@ def parse_tasks(text: str) -> tuple[str, ...]:
     return tasks
 
 
+def _emit(args, result, fmt) -> int:
+    """Print a benchmark's result: one JSON object with --json, else its text."""
+    if args.json:
+        print_json(result)
+    else:
+        sys.stdout.write(fmt(result) + "\n")
+    return 0
+
+
 def cmd_bench(args) -> int:
     """Run the benchmark `args.bench` names and print its result (with --json as one JSON object)."""
     if args.bench == "tasks":
@@ -83,12 +94,8 @@ def cmd_bench(args) -> int:
             value = getattr(args, name)
             if value is not None and value < low:
                 raise UsageError(f"--{name}: expected >= {low}, got {value}")
-        result = bench_tracking(tasks=tasks, seeds=seeds, n_rollouts=args.n, n_frames=args.frames)
-        if args.json:
-            print_json(result)
-        else:
-            sys.stdout.write(format_bench_tracking(result) + "\n")
-        return 0
+        return _emit(args, bench_tracking(tasks=tasks, seeds=seeds, n_rollouts=args.n, n_frames=args.frames),
+                     format_bench_tracking)
     if args.bench == "viewer":
         if args.json:  # viser prints its banner to stdout; keep stdout one JSON object
             with contextlib.redirect_stdout(sys.stderr):
@@ -98,24 +105,10 @@ def cmd_bench(args) -> int:
             bench_viewer(args.n, args.frames)
         return 0
     if args.bench == "triage":
-        from emboalign_viz.bench.triage import bench_triage, format_bench_triage
-
-        result = bench_triage(tasks=parse_tasks(args.tasks), seeds=parse_seeds(args.seeds), bases=args.bases,
-                              quiet=args.json)
-        if args.json:
-            print_json(result)
-        else:
-            sys.stdout.write(format_bench_triage(result) + "\n")
-        return 0
+        return _emit(args, bench_triage(tasks=parse_tasks(args.tasks), seeds=parse_seeds(args.seeds),
+                                        bases=args.bases, quiet=args.json), format_bench_triage)
     if args.bench == "review":
-        from emboalign_viz.bench.review import bench_review, format_bench_review
-
-        result = bench_review()
-        if args.json:
-            print_json(result)
-        else:
-            sys.stdout.write(format_bench_review(result) + "\n")
-        return 0
+        return _emit(args, bench_review(), format_bench_review)
     if args.bench == "optimize":
         result = bench_optimize_cli(T=args.frames)
     else:

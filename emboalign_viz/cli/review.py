@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import sys
+import time
+from pathlib import Path
 
 from emboalign_viz.cli.common import UsageError, print_json
 from emboalign_viz.review import explain, load_stored
+from emboalign_viz.review.diff import DiffError, diff_trials, format_diff
+from emboalign_viz.review.triage import TRIAGE_STAGES, Triage, triage
 from emboalign_viz.runner import resolve_store
 from emboalign_viz.store import SessionStore
 from emboalign_viz.store.records import jsonable
+from emboalign_viz.store.schema import SessionError
 
 
 def explanation_of(stored):
@@ -57,17 +62,8 @@ def cmd_explain(args) -> int:
     return 0
 
 
-TRIAGE_STAGES = ("observation", "keypoints", "constraints", "plausibility", "tracking", "depth", "selection",
-                 "grasp", "retarget", "optimize", "execute")
-
-
 def triage_target(target: str, store_root=None) -> list:
     """Triage of one session directory, or of every session in a store directory: [(id, Triage | error)]."""
-    from pathlib import Path
-
-    from emboalign_viz.review.triage import Triage, triage
-    from emboalign_viz.store.schema import SessionError
-
     path = Path(target)
     if (path / "manifest.json").is_file() or "@" in target:
         return [(path.name, triage(load_stored(target, stages=TRIAGE_STAGES)))]
@@ -91,8 +87,6 @@ def triage_target(target: str, store_root=None) -> list:
 
 def cmd_triage(args) -> int:
     """Print (or --json) the suggested failure mode of a session, or of every session of a store."""
-    import time
-
     t0 = time.perf_counter()
     results = triage_target(str(args.target))
     wall = time.perf_counter() - t0
@@ -118,8 +112,6 @@ def cmd_triage(args) -> int:
 
 def cmd_diff(args) -> int:
     """Compare two sessions, or two selection versions of one (DIR@N); refuses two tasks or scenes."""
-    from emboalign_viz.review.diff import DiffError, diff_trials, format_diff
-
     store = SessionStore(resolve_store(args.store))
     stages = ("observation", "constraints", "plausibility", "selection", "retarget", "optimize", "execute")
     a, b = load_stored(args.a, store, stages=stages), load_stored(args.b, store, stages=stages)

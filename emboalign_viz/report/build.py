@@ -23,14 +23,12 @@ from emboalign_viz.report.tables import (
     failure_breakdown,
     success_table,
 )
+from emboalign_viz.review.stored import load_stored
+from emboalign_viz.review.triage import TRIAGE_STAGES, triage
 from emboalign_viz.store.annotations import FAILURE_MODES, Annotation, AnnotationStore
 from emboalign_viz.store.schema import SessionError
 from emboalign_viz.store.sessions import SessionStore, default_store_root
 from pipeline.core.config import TASKS
-
-# What the machine suggestion reads of a failed session (the stage outputs triage uses).
-TRIAGE_STAGES = ("observation", "keypoints", "constraints", "plausibility", "tracking", "depth", "selection",
-                 "grasp", "retarget", "optimize", "execute")
 
 
 def build_report(store_root: Path | str | None, *, tasks: Sequence[str] | None = None,
@@ -120,9 +118,6 @@ def with_suggestion(trial: Trial, path: Path, problems: list[str]) -> Trial:
     """The trial with the machine's suggested failure mode (`emboalign_viz.review.triage`) when it failed."""
     if trial.success:
         return trial
-    from emboalign_viz.review import load_stored  # the review loads only the stage outputs it reads
-    from emboalign_viz.review.triage import triage
-
     try:
         tri = triage(load_stored(path, stages=TRIAGE_STAGES))
     except (SessionError, OSError, KeyError, ValueError) as e:

@@ -59,8 +59,6 @@ def markdown_bookmarks(b: BookmarkCounts) -> str:
 
 def markdown_suggestions(sa) -> list[str]:
     """Machine suggestions beside human labels: the matrix and the agreement."""
-    from emboalign_viz.report.model import BREAKDOWN_MODES, MODE_LABELS
-
     cols = [m for m in sa.matrix[next(iter(sa.matrix))]]
     agree = "–" if sa.agreement is None else f"{sa.agreement * 100:.0f}%"
     out = ["## Machine suggestions and human labels", "",

@@ -42,8 +42,8 @@ class ExplainCache:
             return None
         opt = trial.outputs.get("optimize") if trial.state("optimize") in ("done", "reused") else None
         prog = trial.program
-        key = (id(sel), id(prog), id(opt))
-        if key != self._key:
+        key = (sel, prog, opt)  # the objects themselves: an id could be reused once one is freed
+        if self._key is None or any(a is not b for a, b in zip(key, self._key)):
             scores = trial.outputs.get("plausibility")
             self._value = explain(sel, scores.plausibility if scores is not None else None, prog,
                                   opt.trace if opt is not None else None)

@@ -6,7 +6,7 @@
 - `moving_object`: which object a rollout moves.
 - `program_refs`: which keypoints each constraint reads (from the program's AST), which objects its
   docstring names, and where the two disagree.
-- `grasp_hold`: how much of the grasped object's observed surface lies between the fingers.
+- `grasp_hold`, `contact_distance`: what the fingers close on, and whether a contact touches the object.
 - `image_still_depth_moving`: objects still in the image whose lifted depth changes over time.
 """
 
@@ -250,11 +250,26 @@ def grasp_hold(grasp: Grasp, observation: Observation, slab_half_width: float = 
     return abs(lo + hi) / 2.0, lo, hi, int(inside.sum())
 
 
-def image_still_depth_moving(track2d: Track2D, track3d: Track3D, keypoints: Keypoints, still_px: float = 1.5
-                             ) -> list[tuple[str, float, float, tuple[int, ...]]]:
+def contact_distance(grasp: Grasp, observation: Observation) -> float:
+    """Distance from the nearer of the grasp's contacts to its object's nearest observed point (m; inf
+    without points). An antipodal grasp found on the object has a contact on what was seen of it."""
+    inst = next((i for i, n in observation.instance_names.items() if n == grasp.object_name), None)
+    pts = object_surface(observation, inst) if inst is not None else np.zeros((0, 3))
+    contacts = np.asarray(grasp.contacts, dtype=np.float64).reshape(-1, 3)
+    if pts.shape[0] == 0 or contacts.shape[0] == 0:
+        return float("inf")
+    return min(float(np.min(np.linalg.norm(pts - q, axis=1))) for q in contacts)
+
+
+def image_still_depth_moving(track2d: Track2D, track3d: Track3D, keypoints: Keypoints, still_px: float = 1.5,
+                             clear_px: float = 30.0) -> list[tuple[str, float, float, tuple[int, ...]]]:
     """Objects that stay still in the image while their lifted 3D position moves: (name, image motion px,
-    3D travel m (the median over its keypoints), timesteps where it is over half its largest) per object. A still object
-    whose depth changes means the calibrated depth is not consistent over time."""
+    3D travel m (the median over its keypoints), timesteps where it is over half its largest) per object.
+
+    A still object whose depth changes means the calibrated depth is not consistent over time. Frames where
+    another object's keypoints come within `clear_px` of it in the image are left out: something over it
+    (a carried object, a pressed lever) gives its pixels that object's depth, which is occlusion, not a
+    depth error."""
     ids = np.asarray(keypoints.instance_ids)
     uv = np.asarray(track2d.uv, dtype=np.float64)
     vis = np.asarray(track2d.visible, dtype=bool)
@@ -272,9 +287,15 @@ def image_still_depth_moving(track2d: Track2D, track3d: Track3D, keypoints: Keyp
         still = img <= still_px
         if still.sum() < max(3, 0.5 * len(img)):
             continue
+        others = np.flatnonzero(ids != inst)
+        clear = np.ones(len(img), dtype=bool)
+        if others.size:
+            gap = np.linalg.norm(uv[:, k, None, :] - uv[:, None, others, :], axis=-1)  # (T, k, o)
+            gap = np.where(np.isfinite(gap), gap, np.inf)
+            clear = gap.min(axis=(1, 2)) > clear_px
         per = np.linalg.norm(xyz[:, k] - xyz[0, k], axis=-1)  # (T, k): each keypoint's own 3D motion
         d = np.median(per, axis=1)  # one keypoint whose depth pixel is covered does not move the median
-        d = np.where(still & np.isfinite(d), d, 0.0)
+        d = np.where(still & clear & np.isfinite(d), d, 0.0)
         travel = float(d.max())
         ts = tuple(int(t) for t in np.flatnonzero(d > 0.5 * travel)) if travel > 0 else ()
         out.append((keypoints.object_names[int(k[0])], float(img[still].max()), travel, ts))

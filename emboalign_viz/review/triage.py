@@ -13,8 +13,9 @@ mode with the highest score. The rules, in the order a failure propagates:
   reads only objects no rollout moves is violated by the same amount in every rollout;
 - video generation quality: the rollout that was followed (or, with nothing accepted, the lifted ones)
   jumps, deforms or loses the moving object, or does not do the task in its own keypoints;
-- retargeting failure: the grasp is off the middle of what its fingers close on, the executed gripper
-  closed on nothing, or the gripper itself hit the scene;
+- retargeting failure: neither grasp contact touches the object's observed surface, the grasp centre is
+  not where its contacts are, the executed gripper closed on nothing (by the executor's own checks), or
+  the gripper itself hit the scene;
 - when every stage says the plan satisfies the constraints, the grasp held and the task still failed,
   the constraints do not say what the task needs: keypoint referring (with retargeting second);
 - other: what is left.
@@ -30,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from emboalign_viz.review.signals import (
+    contact_distance,
     grasp_hold,
     image_still_depth_moving,
     moving_object,
@@ -49,13 +51,18 @@ JUMP_MIN = 0.04  # m: a one-frame centroid step this large (and JUMP_RATIO x the
 JUMP_RATIO = 4.0
 DRIFT_BAD = 0.012  # m: RMS change of an object's pairwise keypoint distances: it deformed
 VANISHED_FRAMES = 3  # frames with half an object's keypoints vanished
-GRASP_OUTSIDE = 0.003  # m: the grasp centre this far outside what the fingers close on (along the closing axis)
-GRASP_OFF_CENTRE = 0.02  # m: ... or this far from its middle (one view sees one side: up to ~1.5 cm is normal)
+GRASP_CONTACT_OFF = 0.01  # m: the nearer grasp contact this far from the object's observed surface
+GRASP_TCP_OFF = 0.01  # m: the grasp centre this far from the middle of its own contacts
+GRASP_OUTSIDE = 0.003  # m: the grasp centre this far outside what the fingers close on (along the closing axis) ...
+GRASP_OFF_CENTRE = 0.02  # m: ... and this far from its middle: weak (one view sees one side of an object)
 STILL_DEPTH_MOVES = 0.01  # m: an object still in the image (1.5 px) whose lifted position moves this much
 FIT_RESIDUAL_BAD = 0.02  # m: the retarget's per-frame rigid-fit residual
 PENETRATION_BAD = 0.005  # m: the executor's own rule for a body entering another
 STATIC_TRAVEL = 0.01  # m: an object whose centroid travels less is static in that rollout
 OTHER_SCORE = 0.3
+# The stage outputs the rules read (what a stored session needs to load for its triage).
+TRIAGE_STAGES = ("observation", "keypoints", "constraints", "plausibility", "tracking", "depth", "selection",
+                 "grasp", "retarget", "optimize", "execute")
 # A jump, a deformation or a vanishing in the lifted tracks is supporting evidence only: the embedded
 # tracker loses a carried object under the gripper on clean rollouts too (7-15 cm jumps measured).
 TRACK_SHAPE_MAX = 0.5
@@ -269,25 +276,36 @@ def _retarget_rules(stored: StoredTrial, outcome: str, depth_score: float) -> li
     grasp, obs = stored.get("grasp"), stored.get("observation")
     if grasp is not None and obs is not None:
         off, lo, hi, n = grasp_hold(grasp, obs)
+        touch = contact_distance(grasp, obs)
+        mid = np.asarray(grasp.contacts, dtype=np.float64).reshape(-1, 3).mean(axis=0)
+        tcp_off = float(np.linalg.norm(np.asarray(grasp.T_world_grasp)[:3, 3] - mid))
         if not math.isfinite(off):
             out.append(Evidence("retargeting-failure", "grasp",
                                 f"no observed point of {grasp.object_name} lies between the fingers: T_grasp holds "
                                 f"nothing", 0.9))
-        elif lo > GRASP_OUTSIDE or hi < -GRASP_OUTSIDE:
+        elif touch > GRASP_CONTACT_OFF:
             out.append(Evidence("retargeting-failure", "grasp",
-                                f"the grasp centre is outside what its fingers close on: {grasp.object_name} spans "
-                                f"{lo * 100:.1f} to {hi * 100:.1f} cm along the closing axis ({n} observed points), "
-                                f"{off * 100:.1f} cm off its middle: T_grasp does not hold the object where the plan "
+                                f"neither grasp contact touches {grasp.object_name}: the nearer one is {touch * 100:.1f} "
+                                f"cm from its observed surface (the fingers close on {lo * 100:.1f} to {hi * 100:.1f} "
+                                f"cm of it along the closing axis): T_grasp does not hold the object where the plan "
                                 f"assumes", 0.9))
-        elif off > GRASP_OFF_CENTRE:
+        elif tcp_off > GRASP_TCP_OFF:
+            out.append(Evidence("retargeting-failure", "grasp",
+                                f"the grasp centre is {tcp_off * 100:.1f} cm from the middle of its own contacts: "
+                                f"T_grasp is not where the grasp was found", 0.85))
+        elif off > GRASP_OFF_CENTRE and (lo > GRASP_OUTSIDE or hi < -GRASP_OUTSIDE):
             out.append(Evidence("retargeting-failure", "grasp",
                                 f"the grasp centre is {off * 100:.1f} cm off the middle of what its fingers close on "
                                 f"({grasp.object_name} spans {lo * 100:.1f} to {hi * 100:.1f} cm along the closing "
-                                f"axis, {n} observed points)", float(min(0.8, 0.5 + 0.1 * off / GRASP_OFF_CENTRE))))
+                                f"axis, {n} observed points; one view sees one side, so this is weak)", 0.5))
     ex = stored.get("execute")
     record = ex.record if ex is not None and isinstance(ex.record, dict) else {}
     held = record.get("grasp", {}).get("attached") if isinstance(record.get("grasp"), dict) else None
-    if outcome == "failure" and held is False:
+    verdict = verdict_of(stored)
+    failed_checks = [c.get("text", "") for c in (verdict.details.get("checks", []) if verdict is not None else [])
+                     if isinstance(c, dict) and not c.get("passed", True)]
+    # the executor's own judgement: a task that pushes without holding records "not attached" and passes
+    if outcome == "failure" and held is False and any("grasp" in c for c in failed_checks):
         why = record["grasp"].get("why", "")
         out.append(Evidence("retargeting-failure", "execute",
                             f"the executed gripper closed on nothing{': ' + why if why else ''}", 0.85))

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 from emboalign_viz.store.bookmarks import BOOKMARKS_MIGRATION, BookmarksMixin
+from emboalign_viz.store.fields import FieldError, check_moment, check_owner
 
 DB_NAME = "annotations.sqlite"
 SCHEMA_VERSION = 2
@@ -83,13 +84,8 @@ _MIGRATIONS: tuple[str, ...] = (
 assert len(_MIGRATIONS) == SCHEMA_VERSION
 
 
-class AnnotationError(ValueError):
+class AnnotationError(FieldError):
     """A bad annotation field (``field`` names it) or an unreadable annotation file."""
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.message = message
 
 
 @dataclass(frozen=True)
@@ -134,25 +130,13 @@ def _params_json(params: Any) -> str:
         raise AnnotationError("params", f"must be plain JSON ({e})") from None
 
 
-def _check_optional_int(name: str, value: Any, minimum: int) -> None:
-    if value is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise AnnotationError(name, f"expected an integer >= {minimum} or None, got {value!r}")
-    if value < minimum:
-        raise AnnotationError(name, f"expected an integer >= {minimum} or None, got {value}")
-
-
 def validate(a: Annotation) -> Annotation:
     """Check every field; returns the annotation with its author and note stripped.
 
     Raises:
         AnnotationError: naming the field and the allowed values.
     """
-    if not isinstance(a.session_id, str) or not a.session_id.strip():
-        raise AnnotationError("session_id", "expected a non-empty session id")
-    if not isinstance(a.author, str) or not a.author.strip():
-        raise AnnotationError("author", "an annotation needs an author (a non-empty name)")
+    check_owner(AnnotationError, a.session_id, a.author, "an annotation")
     if a.outcome not in OUTCOMES:
         raise AnnotationError("outcome", f"expected one of {', '.join(OUTCOMES)}, got {a.outcome!r}")
     if a.failure_mode is not None and a.failure_mode not in FAILURE_MODES:
@@ -161,9 +145,7 @@ def validate(a: Annotation) -> Annotation:
     if a.outcome == "success" and a.failure_mode is not None:
         raise AnnotationError("failure_mode", f"a successful trial has no failure mode (got {a.failure_mode!r}); "
                                               "set outcome='failure' or failure_mode=None")
-    _check_optional_int("rollout", a.rollout, 0)
-    _check_optional_int("frame", a.frame, 0)
-    _check_optional_int("constraint_version", a.constraint_version, 1)
+    check_moment(AnnotationError, a.rollout, a.frame, a.constraint_version)
     if not isinstance(a.note, str):
         raise AnnotationError("note", f"expected text, got {type(a.note).__name__}")
     if a.created is not None:

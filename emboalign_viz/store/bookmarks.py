@@ -19,6 +19,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from emboalign_viz.store.fields import FieldError, check_moment, check_owner
+
 MAX_BOOKMARK_NOTE = 2000  # characters, after trimming
 
 # Schema version 1 -> 2: the bookmarks table (run by AnnotationStore's migrations, in one transaction).
@@ -43,13 +45,8 @@ BOOKMARKS_MIGRATION = f"""
 _COLUMNS = ("id", "session_id", "author", "created", "rollout", "frame", "note", "constraint_version")
 
 
-class BookmarkError(ValueError):
+class BookmarkError(FieldError):
     """A bad bookmark field (``field`` names it; the message says what was expected)."""
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.message = message
 
 
 @dataclass(frozen=True)
@@ -73,28 +70,14 @@ class Bookmark:
         return asdict(self)
 
 
-def _check_optional_int(name: str, value: Any, minimum: int) -> None:
-    if value is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise BookmarkError(name, f"expected an integer >= {minimum} or None, got {value!r}")
-    if value < minimum:
-        raise BookmarkError(name, f"expected an integer >= {minimum} or None, got {value}")
-
-
 def validate_bookmark(b: Bookmark) -> Bookmark:
     """Check every field; returns the bookmark with its session id, author and note trimmed.
 
     Raises:
         BookmarkError: naming the field and what was expected.
     """
-    if not isinstance(b.session_id, str) or not b.session_id.strip():
-        raise BookmarkError("session_id", "expected a non-empty session id")
-    if not isinstance(b.author, str) or not b.author.strip():
-        raise BookmarkError("author", "a bookmark needs an author (a non-empty name)")
-    _check_optional_int("rollout", b.rollout, 0)
-    _check_optional_int("frame", b.frame, 0)
-    _check_optional_int("constraint_version", b.constraint_version, 1)
+    check_owner(BookmarkError, b.session_id, b.author, "a bookmark")
+    check_moment(BookmarkError, b.rollout, b.frame, b.constraint_version)
     if not isinstance(b.note, str):
         raise BookmarkError("note", f"expected text, got {type(b.note).__name__}")
     note = b.note.strip()

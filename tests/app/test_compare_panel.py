@@ -129,3 +129,21 @@ def test_compare_in_the_browser_two_trajectories_follow_the_slider(tmp_path, ser
     finally:
         app._stop.set()
         state.close()
+
+
+def test_both_recordings_open_together_on_one_timeline(pair):
+    import rerun as rr
+
+    a, b = pair
+    ids, timelines = [], []
+    for s in (a, b):
+        reader = rr.chunk.RrdReader(str(s.path / "recording.rrd"))
+        (entry,) = reader.recordings()
+        ids.append((entry.application_id, entry.recording_id))
+        names = set()
+        for chunk in reader.stream():
+            names |= {n for n in chunk.to_record_batch().schema.names if ":" not in n}
+        timelines.append(names)
+    # one application, two recordings (the viewer lists both), the same timelines to scrub them on
+    assert ids[0][0] == ids[1][0] and ids[0][1] == a.session_id and ids[1][1] == b.session_id
+    assert {"frame", "iteration"} <= timelines[0] & timelines[1]

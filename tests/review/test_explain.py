@@ -165,3 +165,20 @@ def test_counterfactuals_flip_the_decision_when_applied(lifted_trial):
     assert _apply(tr, disabled=frozenset({dom})) == toggles[0].expect_accepted == first.rollout
     assert not next(c for c in tr.program.constraints if c.name == dom).enabled
     assert len(tr.programs) >= 2  # the toggle is a new version; the old one stays
+
+
+def test_lift_it_gives_a_never_lifted_rollout_its_numbers():
+    from emboalign_viz.app.panels.why import edit_for
+
+    with Trial(PipelineConfig(task="stack", seed=0, n_rollouts=6, n_frames=24)) as tr:
+        tr.run_all(until="selection")
+        ex = _now(tr)
+        unlifted = [w for w in ex.rollouts if not w.lifted]
+        if not unlifted:
+            pytest.skip("selection lifted every rollout on this trial")
+        w = unlifted[0]
+        assert w.cost is None and [a.kind for a in w.actions] == ["lift"]
+        result = apply_edit(tr, edit_for(w.actions[0], ex.disabled, None), run_stage=tr.run_stage)
+        assert result.config_changes == {"lift_all": (False, True)} and "selection" in result.reran
+        after = _now(tr).rollout(w.rollout)
+        assert after.lifted and after.cost is not None and after.cost == tr.outputs["selection"].cost(w.rollout).total

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from emboalign_viz.bench.triage import RadialWarpDepth, _stored, inject, wrong_keypoint_program
-from emboalign_viz.review.signals import grasp_hold, program_refs
+from emboalign_viz.review.signals import grasp_hold, object_motion, program_refs
 from emboalign_viz.review.triage import _depth_rules, _retarget_rules, _video_rules, triage
 from pipeline.core.config import TASKS, PipelineConfig
 from pipeline.graph.trial import Trial
@@ -149,3 +149,78 @@ def replace_eps(cfg, eps):
     from dataclasses import replace
 
     return replace(cfg, eps=eps)
+
+
+def _with(base_trial, **outputs):
+    from dataclasses import replace as dc_replace
+
+    st = _stored(base_trial, "built")
+    return dc_replace(st, outputs={**st.outputs, **outputs})
+
+
+def _failed_execution(base_trial, checks=("built for the test",), **record):
+    from dataclasses import replace as dc_replace
+
+    ex = base_trial.outputs["execute"]
+    details = {**ex.verdict.details, "checks": [{"passed": False, "text": c} for c in checks]}
+    verdict = dc_replace(ex.verdict, success=False, reason="failed: " + "; ".join(checks), details=details)
+    return dc_replace(ex, verdict=verdict, record={**ex.record, **record})
+
+
+def test_execute_rules_name_a_grasp_that_held_nothing_and_a_gripper_that_hit(base):
+    why = "the TCP is 2.0 cm outside green_block"
+    ex = _failed_execution(base, checks=(f"no grasp: {why}",),
+                           grasp={"attached": False, "why": why, "object": "green_block"})
+    tri = triage(_with(base, execute=ex))
+    assert tri.mode == "retargeting-failure"
+    assert any(e.stage == "execute" and "closed on nothing" in e.text and "2.0 cm outside" in e.text
+               for e in tri.evidence)
+    # a task that pushes without holding (the executor passes its grasp check): not evidence
+    pushed = _failed_execution(base, checks=("arm pressed to 9.1 deg from closed",),
+                               grasp={"attached": False, "why": "pushed, not held", "object": "green_block"})
+    assert not any("closed on nothing" in e.text for e in _retarget_rules(_with(base, execute=pushed), "failure", 0.0))
+    hit = {"kind": "penetration", "a": "gripper", "b": "red_block", "max_depth": 0.012, "t_s": 1.5, "pose": 20.0}
+    ev = _retarget_rules(_with(base, execute=_failed_execution(base, contacts=[hit])), "failure", 0.0)
+    assert any("gripper itself enters red_block by 12 mm" in e.text for e in ev)
+    small = dict(hit, max_depth=0.004)  # within the executor's own 5 mm rule: not evidence
+    ev = _retarget_rules(_with(base, execute=_failed_execution(base, contacts=[small])), "failure", 0.0)
+    assert not any("gripper itself" in e.text for e in ev)
+
+
+def test_a_plan_that_keeps_the_constraints_and_still_fails_points_at_the_constraints(base):
+    sel = base.outputs["selection"]
+    acc = sel.selection.accepted
+    if acc is None or sel.cost(acc).total > 0.01 or np.sum(base.outputs["optimize"].trace.constraint_costs[-1]) > 0.01:
+        pytest.skip("this base's plan does not keep the constraints")
+    ex = _failed_execution(base, grasp={"attached": True, "why": "", "object": "green_block"}, contacts=[])
+    tri = triage(_with(base, execute=ex))
+    assert tri.mode == "vlm-keypoint-referring" and "the grasp held, yet the task failed" in tri.evidence[0].text
+    assert tri.scores["retargeting-failure"] < tri.scores["vlm-keypoint-referring"]
+
+
+def test_nothing_accepted_is_blamed_on_the_video_and_other_is_the_floor(base):
+    from dataclasses import replace as dc_replace
+
+    sel = base.outputs["selection"]
+    none = dc_replace(sel, selection=dc_replace(sel.selection, accepted=None, eps=1e-12))
+    st = _with(base, selection=none)
+    st = dc_replace(st, outputs={k: v for k, v in st.outputs.items() if k not in ("grasp", "retarget", "optimize",
+                                                                                "execute")}, verdict=None)
+    tri = triage(st)
+    assert tri.outcome == "nothing-accepted" and tri.mode == "video-generation-quality"
+    assert "meets eps" in tri.evidence[0].text and tri.scores["other"] == 0.3
+    # the accepted rollout moving another object than the program grasps
+    kp = base.outputs["keypoints"]
+    lifted = base.outputs["depth"]
+    tr = lifted.get(sel.selection.accepted) if sel.selection.accepted is not None else lifted.tracks[0]
+    ids = np.asarray(kp.instance_ids)
+    g = ids[base.program.grasp_keypoint]
+    xyz = np.array(tr.xyz)
+    xyz[:, ids == g] = xyz[0, ids == g]  # the grasped object stays where it was ...
+    xyz[:, ids != g] += np.linspace(0, 0.1, xyz.shape[0])[:, None, None] * np.array([1.0, 0, 0])  # ... another moves
+    moved = dc_replace(lifted, tracks=tuple(dc_replace(t, xyz=xyz) if t.rollout == tr.rollout else t
+                                           for t in lifted.tracks))
+    acc_sel = dc_replace(sel, selection=dc_replace(sel.selection, accepted=tr.rollout))
+    motions = {tr.rollout: object_motion(moved.get(tr.rollout), kp)}
+    ev = _video_rules(_with(base, depth=moved, selection=acc_sel), motions, 0.0)
+    assert any("moves" in e.text and "not" in e.text and e.score >= 0.7 for e in ev)

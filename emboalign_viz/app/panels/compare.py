@@ -24,6 +24,7 @@ from emboalign_viz.review.live import stored_from_trial
 from emboalign_viz.review.stored import READ, StoredTrial, load_stored
 from emboalign_viz.store import SessionStore
 from emboalign_viz.store.schema import SessionError
+from pipeline.constraints import scope_mask
 from pipeline.selection.spatial import grasped_mask
 
 B_RGB = (150, 60, 210)  # the other run
@@ -234,8 +235,6 @@ class ComparePanel:
         cost = sel.cost(acc) if acc is not None else None
         if cost is None or prog is None:
             return None
-        from pipeline.constraints import scope_mask
-
         mask = scope_mask(prog, cost.values.shape[0], mode=st.config.scope_mode)
         return per_timestep_cost(cost.values, mask)
 
@@ -243,8 +242,6 @@ class ComparePanel:
         opt, prog, kp = st.get("optimize"), st.get("constraints"), st.get("keypoints")
         if opt is None or prog is None or kp is None:
             return None
-        from pipeline.constraints import scope_mask
-
         grasped = grasped_mask(prog, kp.instance_ids)
         ee, kps = trajectory_inputs(opt.trajectory.T_world_ee, kp.xyz, grasped)
         try:

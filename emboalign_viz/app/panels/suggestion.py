@@ -51,9 +51,9 @@ class SuggestionBox:
     def update(self) -> Triage | None:
         """Recompute if the outputs changed, redraw, and return the suggestion."""
         trial = self.state.trial
-        key = tuple(id(trial.outputs.get(s)) for s in ("selection", "grasp", "optimize", "execute", "depth")) + (
+        key = tuple(trial.outputs.get(s) for s in ("selection", "grasp", "optimize", "execute", "depth")) + (
             len(self.state.session.manifest.get("verdicts", [])) if self.state.session is not None else 0,)
-        if key != self._key:
+        if self._key is None or any(a is not b for a, b in zip(key[:-1], self._key[:-1])) or key[-1] != self._key[-1]:
             self._key = key
             try:
                 sid = self.state.session.session_id if self.state.session is not None else "this trial"
