@@ -199,22 +199,36 @@ def _referring_rules(stored: StoredTrial, all_motions: dict[int, list]) -> list[
             out.append(Evidence("vlm-keypoint-referring", "constraints",
                                 f"the grasp keypoint {g} is on {gname}, but {len(other)} of {len(movers)} lifted "
                                 f"rollouts move {top}", 0.8, keypoints=(g,)))
-    # a constraint over static objects that every rollout violates alike: no video can satisfy it
+    # a constraint over static objects that (nearly) every rollout violates alike: no video can satisfy it
     if len(all_motions) >= 3:
-        static = {m.name for ms in all_motions.values() for m in ms}
-        static -= {m.name for ms in all_motions.values() for m in ms if m.travel > STATIC_TRAVEL}
+        names = {m.name for ms in all_motions.values() for m in ms}
+        static = {n for n in names if 3 * sum(m.travel <= STATIC_TRAVEL for ms in all_motions.values() for m in ms
+                                               if m.name == n) >= 2 * len(all_motions)}
         for ref in refs:
             n_v, n, vals = _violated(stored, ref.constraint)
-            if n < 3 or n_v < n or not ref.read_objects or not set(ref.read_objects) <= static:
+            if n < 3 or 3 * n_v < 2 * n or not ref.read_objects or not set(ref.read_objects) <= static:
                 continue
-            spread = float(np.std(vals))
-            if spread <= 0.2 * float(np.mean(vals)):
+            med = float(np.median(vals))
+            spread = float(np.median(np.abs(np.asarray(vals) - med)))
+            if med > 0 and spread <= 0.1 * med:
                 out.append(Evidence("vlm-keypoint-referring", "constraints",
-                                    f"{ref.constraint} reads only keypoints of {', '.join(ref.read_objects)}, which no "
-                                    f"rollout moves, and every one of {n} lifted rollouts violates it by "
-                                    f"{np.mean(vals) * 100:.1f} cm (spread {spread * 100:.1f} cm): no video can satisfy "
-                                    f"it; check the keypoints it references ({', '.join(map(str, ref.reads))})",
+                                    f"{ref.constraint} reads only keypoints of {', '.join(ref.read_objects)}, which "
+                                    f"the rollouts leave where it is, and {n_v} of {n} lifted rollouts violate it by "
+                                    f"{med * 100:.1f} cm alike (median deviation {spread * 100:.2f} cm): no video can "
+                                    f"satisfy it; check the keypoints it references ({', '.join(map(str, ref.reads))})",
                                     0.85, keypoints=ref.reads))
+    # the docstring names keypoints by number, and the code reads another
+    for ref in refs:
+        extra = [k for k in ref.reads if ref.named_keypoints and k not in ref.named_keypoints]
+        missing = [k for k in ref.named_keypoints if k not in ref.reads]
+        if extra and missing:
+            n_v, n, _ = _violated(stored, ref.constraint)
+            out.append(Evidence("vlm-keypoint-referring", "constraints",
+                                f"{ref.constraint}'s docstring names keypoint{'s' if len(ref.named_keypoints) > 1 else ''} "
+                                f"{', '.join(map(str, ref.named_keypoints))}, but its code reads "
+                                f"{', '.join(map(str, extra))} ({', '.join(sorted({kp.object_names[k] for k in extra}))}) "
+                                f"and not {', '.join(map(str, missing))}; it is violated in {n_v} of {n} lifted rollouts",
+                                0.75, keypoints=tuple(extra)))
     return out
 
 

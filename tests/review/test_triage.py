@@ -58,6 +58,8 @@ def test_embedded_programs_name_every_object_they_read(task):
         refs = program_refs(t.program, t.outputs["keypoints"], t.outputs["observation"].instance_names)
         assert refs and all(r.reads for r in refs)
         assert [r.constraint for r in refs if r.unnamed_reads or r.background_reads or r.odd_in_group] == []
+        # a keypoint number its docstring names is one the code reads
+        assert [r.constraint for r in refs if any(k not in r.reads for k in r.named_keypoints)] == []
         rng = np.random.default_rng(0)
         src, name, k, k2 = wrong_keypoint_program(t.program.source, t.program, t.outputs["keypoints"],
                                                   t.outputs["observation"].instance_names, rng)
