@@ -188,7 +188,7 @@ def inject(base, cause: str, rng) -> tuple[Any, str]:
     raise ValueError(f"cause {cause!r}: expected one of {CAUSES}")
 
 
-def bench_triage(tasks: tuple[str, ...] = TASKS, seeds: tuple[int, ...] = tuple(range(200, 210)), bases: int = 12,
+def bench_triage(tasks: tuple[str, ...] = TASKS, seeds: tuple[int, ...] = tuple(range(200, 210)), bases: int = 14,
                  quiet: bool = False) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); the JSON has `agreement` and `confusion`."""
     from pipeline.graph.trial import Trial  # heavy: the stage graph loads pipeline.sim (open3d)

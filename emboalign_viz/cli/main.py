@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = bsub.add_parser("triage", help="failure triage against one known injected cause per trial")
     b.add_argument("--tasks", default="all")
     b.add_argument("--seeds", default="200-209", help="evaluation seeds to take base trials from (A-B or a list)")
-    b.add_argument("--bases", type=int, default=12, help="base trials (each gives 5 trials: 4 causes + a clean one)")
+    b.add_argument("--bases", type=int, default=14, help="base trials (each gives 5 trials: 4 causes + a clean one)")
     b.add_argument("--json", action="store_true")
     b = bsub.add_parser("review", help="explain / badge / triage timings against their targets")
     b.add_argument("--json", action="store_true")

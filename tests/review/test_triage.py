@@ -226,3 +226,28 @@ def test_nothing_accepted_is_blamed_on_the_video_and_other_is_the_floor(base):
     motions = {tr.rollout: object_motion(moved.get(tr.rollout), kp)}
     ev = _video_rules(_with(base, depth=moved, selection=acc_sel), motions, 0.0)
     assert any("moves" in e.text and "not" in e.text and e.score >= 0.7 for e in ev)
+
+
+def test_bench_triage_scores_the_triage_against_the_injected_causes(monkeypatch):
+    """The bench's bookkeeping on a stand-in triage that always says "depth": it agrees only with the
+    depth trials that failed, the clean controls it calls failures are misses, and trials whose cause
+    did not make them fail are left out of the matrix."""
+    import emboalign_viz.bench.triage as bt
+    from emboalign_viz.review.triage import Triage
+
+    def fake(stored):
+        ex = stored.get("execute")
+        if ex is not None and ex.verdict.success:
+            return Triage(stored.label, "success", None, 1.0, (), {}, "")
+        return Triage(stored.label, "failure", "depth-estimation", 0.5, (), {}, "")
+
+    monkeypatch.setattr(bt, "triage", fake)
+    r = bt.bench_triage(tasks=("stack",), seeds=(0,), bases=1, quiet=True)
+    assert r["bases"] == 1 and r["trials_all"] == 5 and set(r["confusion"]) == set(bt.CAUSES)
+    judged = [row for row in r["rows"] if not (row["cause"] != "clean" and row["outcome"] == "success")]
+    assert r["trials"] == len(judged) and r["injected_but_succeeded"] == 5 - len(judged)
+    agree = [row["cause"] for row in judged if row["agree"]]
+    assert set(agree) <= {"depth", "clean"}
+    assert r["agreement"] == pytest.approx(len(agree) / len(judged))
+    assert sum(sum(v.values()) for v in r["confusion"].values()) == len(judged)
+    assert "agreement" in bt.format_bench_triage(r)
