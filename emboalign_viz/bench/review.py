@@ -50,16 +50,16 @@ def bench_review(n_rollouts: int = 16, n_frames: int = 48, copies: int = 100) ->
         prog = root / "never.py"  # a constraint no rollout meets: nothing is accepted, the triage runs in full
         prog.write_text('def never(end_effector, keypoints):\n    """Never satisfied."""\n    return 1.0\n')
         out = run_headless(cfg, store=root / "one", rerun=False, program=prog)
-        st = load_stored(out["session"])
-        sel, scores, prog = st.get("selection"), st.get("plausibility"), st.get("constraints")
-        explain_ms = _median_ms(lambda: explain(sel, scores.plausibility, prog, None), 20)
-        rs_frames = [np.zeros((n_frames, 60, 80, 3), np.uint8) for _ in range(n_rollouts)]
+        st = load_stored(out["session"], stages=("rollouts", "constraints", "selection"))
+        sel, prog = st.get("selection"), st.get("constraints")
+        explain_ms = _median_ms(lambda: explain(sel, prog), 20)
+        rs_frames = [r.frames for r in st.get("rollouts").rollouts]  # the frames the gallery draws
         rows = [RolloutRow(d.rollout, d.rank, d.s_vis, d.cost, sel.selection.eps, d.status, d.reason)
                 for d in sel.selection.decisions]
         plain_ms = _median_ms(lambda: gallery_image(rs_frames, rows, 0, None), 20)
 
         def badges():
-            ex = explain(sel, scores.plausibility, prog, None)
+            ex = explain(sel, prog)
             b = {w.rollout: badge(w) for w in ex.rollouts}
             gallery_image(rs_frames, rows, 0, None, b)
 

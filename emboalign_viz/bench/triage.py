@@ -37,8 +37,7 @@ import numpy as np
 
 from emboalign_viz.progress import TerminalProgress
 from emboalign_viz.review.live import stored_from_trial
-from emboalign_viz.review.signals import grasp_hold, program_refs
-from emboalign_viz.review.stored import StoredTrial
+from emboalign_viz.review.signals import grasp_hold, grasped_surface, program_refs
 from emboalign_viz.review.triage import MODES, triage
 from pipeline.core.config import TASKS, PipelineConfig
 from pipeline.core.context import StageContext
@@ -108,10 +107,6 @@ def wrong_keypoint_program(source: str, program, keypoints, instance_names, rng)
     return ast.unparse(tree), ref.constraint, int(k), k2
 
 
-def _stored(trial, label: str) -> StoredTrial:
-    return stored_from_trial(trial, label)
-
-
 def _from_base(base, config):
     from pipeline.graph.trial import Trial  # heavy: the stage graph loads pipeline.sim (open3d)
 
@@ -178,7 +173,7 @@ def inject(base, cause: str, rng) -> tuple[Any, str]:
         side = T[:3, 0].copy()  # along the closing axis, past the far side of what the fingers closed on
         side[2] = 0.0
         side = side / (np.linalg.norm(side) or 1.0)
-        _, lo, hi, _n = grasp_hold(g, base.outputs["observation"])
+        _, lo, hi, _n = grasp_hold(g, grasped_surface(g, base.outputs["observation"]))
         shift = (abs(lo) if np.isfinite(lo) else GRASP_SHIFT_M) + GRASP_BEYOND_M
         T[:3, 3] -= shift * side
         moved = replace(g, T_world_grasp=T, contacts=np.asarray(g.contacts) - shift * side)
@@ -217,7 +212,7 @@ def bench_triage(tasks: tuple[str, ...] = TASKS, seeds: tuple[int, ...] = tuple(
             for cause in CAUSES:
                 tt, what = (base, "nothing") if cause == "clean" else inject(base, cause, rng)
                 try:
-                    tri = triage(_stored(tt, f"{task}-s{seed}-{cause}"))
+                    tri = triage(stored_from_trial(tt, f"{task}-s{seed}-{cause}"))
                     ex = tt.outputs.get("execute") if tt.state("execute") == "done" else None
                     rows.append({"task": task, "seed": seed, "cause": cause, "expected": EXPECTED[cause],
                                  "suggested": tri.mode, "confidence": tri.confidence, "outcome": tri.outcome,

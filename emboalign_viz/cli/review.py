@@ -21,16 +21,14 @@ def explanation_of(stored):
     sel = stored.get("selection")
     if sel is None:
         raise UsageError(f"{stored.path}: no selection stored yet: run the pipeline up to selection first")
-    scores = stored.get("plausibility")
     opt = stored.get("optimize")
-    return explain(sel, scores.plausibility if scores is not None else None, stored.get("constraints"),
-                   opt.trace if opt is not None else None)
+    return explain(sel, stored.get("constraints"), opt.trace if opt is not None else None)
 
 
 def cmd_explain(args) -> int:
     """Print (or --json) every rollout's counterfactuals, or one rollout's with --rollout."""
     stored = load_stored(args.session, SessionStore(resolve_store(args.store)),
-                         stages=("constraints", "plausibility", "selection", "optimize"))
+                         stages=("constraints", "selection", "optimize"))
     ex = explanation_of(stored)
     whys = ex.rollouts
     if args.rollout is not None:

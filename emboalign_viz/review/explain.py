@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.core.types import ConstraintProgram, OptTrace, Plausibility, RolloutCost, SelectionResult
+from pipeline.core.types import ConstraintProgram, OptTrace, RolloutCost, SelectionResult
 from pipeline.selection.eq5 import format_runs
 
 # The share of a constraint's cost that "the timesteps that carry most of it" cover.
@@ -176,7 +176,7 @@ def _timesteps_carrying(cost: RolloutCost, column: int, timesteps: tuple[int, ..
     return picked, float(cum[n - 1] / total)
 
 
-def _shares(cost: RolloutCost, program: ConstraintProgram | None) -> tuple[Share, ...]:
+def _shares(cost: RolloutCost) -> tuple[Share, ...]:
     ts = {v.constraint: v.timesteps for v in cost.violations}
     tot = cost.total if math.isfinite(cost.total) and cost.total > 0 else 0.0
     out = [Share(n, float(c), float(c / tot) if tot else 0.0, ts.get(n, ())) for n, c in cost.per_constraint.items()]
@@ -188,13 +188,12 @@ def _without(cost: RolloutCost, name: str) -> float:
     return math.fsum(0.0 if n == name else float(c) for n, c in cost.per_constraint.items())
 
 
-def explain(result: SelectionResult, plausibility: Plausibility | None = None,
-            program: ConstraintProgram | None = None, trace: OptTrace | None = None) -> Explanation:
+def explain(result: SelectionResult, program: ConstraintProgram | None = None,
+            trace: OptTrace | None = None) -> Explanation:
     """Counterfactuals of every rollout of a selection, from its stored costs (see the module docstring).
 
     Args:
         result: the selection stage's output (decisions and the costs of the lifted rollouts).
-        plausibility: s_vis of every rollout (the decisions carry it too; used for nothing else).
         program: the program the costs were computed with (its switched-off constraints, its columns).
         trace: the optimizer's trace, for `OptimizerWhy` (None: not optimized yet).
     """
@@ -234,7 +233,7 @@ def explain(result: SelectionResult, plausibility: Plausibility | None = None,
                                    actions=acts))
             continue
         err = _broken(cost, d.reason)
-        shares = _shares(cost, program)
+        shares = _shares(cost)
         if err is not None:
             whys.append(RolloutWhy(**base, lifted=True, cost=totals[i], error=err, shares=shares,
                                    sentences=(f"rejected for {err}; no eps or toggle accepts it.", vis)))
@@ -285,8 +284,7 @@ def _why_lifted(i, rank, base, cost, shares, order, totals, costs, broken, eps, 
             actions.append(Action("eps", f"eps {_g(below)}: just below its cost", eps=float(below),
                                   expect_accepted=take if known else None))
         if dom is not None:
-            new = {j: _without(costs[j], dom.constraint) for j in totals}
-            kw.update(without_dominant_cost=new[i])
+            kw.update(without_dominant_cost=_without(cost, dom.constraint))
     else:
         blockers = [j for j in earlier if totals[j] <= c]
         if blockers:

@@ -44,8 +44,6 @@ class ExplainCache:
         prog = trial.program
         key = (sel, prog, opt)  # the objects themselves: an id could be reused once one is freed
         if self._key is None or any(a is not b for a, b in zip(key, self._key)):
-            scores = trial.outputs.get("plausibility")
-            self._value = explain(sel, scores.plausibility if scores is not None else None, prog,
-                                  opt.trace if opt is not None else None)
+            self._value = explain(sel, prog, opt.trace if opt is not None else None)
             self._key = key
         return self._value

@@ -6,7 +6,8 @@
 - `moving_object`: which object a rollout moves.
 - `program_refs`: which keypoints each constraint reads (from the program's AST), which objects its
   docstring names, and where the two disagree.
-- `grasp_hold`, `contact_distance`: what the fingers close on, and whether a contact touches the object.
+- `grasped_surface`, `grasp_hold`, `contact_distance`: the grasped object's observed points, what the
+  fingers close on of them, and whether a contact touches them.
 - `image_still_depth_moving`: objects still in the image whose lifted depth changes over time.
 """
 
@@ -20,7 +21,7 @@ import numpy as np
 
 from pipeline.core.types import ConstraintProgram, Grasp, Keypoints, Observation, Track2D, Track3D
 from pipeline.depth.completion import VANISHED
-from pipeline.depth.lifting import backproject
+from pipeline.grasp.base import object_points
 
 
 @dataclass(frozen=True)
@@ -217,17 +218,13 @@ def program_refs(program: ConstraintProgram, keypoints: Keypoints, instance_name
     return out
 
 
-def object_surface(observation: Observation, instance: int) -> np.ndarray:
-    """(P, 3) world points of one instance's pixels with valid depth in the observation."""
-    m = (np.asarray(observation.instance_masks) == instance) & (np.asarray(observation.depth) > 0)
-    vv, uu = np.nonzero(m)
-    if uu.size == 0:
-        return np.zeros((0, 3))
-    uv = np.stack([uu, vv], -1).astype(np.float64)
-    return backproject(uv, np.asarray(observation.depth)[vv, uu].astype(np.float64), observation.camera)
+def grasped_surface(grasp: Grasp, observation: Observation) -> np.ndarray:
+    """(P, 3) world points of the grasped object as the observation saw it (empty when no mask has its name)."""
+    inst = next((i for i, n in observation.instance_names.items() if n == grasp.object_name), None)
+    return object_points(observation, inst) if inst is not None else np.zeros((0, 3))
 
 
-def grasp_hold(grasp: Grasp, observation: Observation, slab_half_width: float = 0.011, reach: float = 0.052,
+def grasp_hold(grasp: Grasp, pts: np.ndarray, slab_half_width: float = 0.011, reach: float = 0.052,
                tip: float = 0.006) -> tuple[float, float, float, int]:
     """Where the closing fingers meet the grasped object: (off-centre, lo, hi, points).
 
@@ -235,10 +232,8 @@ def grasp_hold(grasp: Grasp, observation: Observation, slab_half_width: float = 
     slab_half_width and -reach <= z <= tip (the embedded gripper's, `pipeline.grasp.embedded.AntipodalConfig`).
     The object's observed points in that slab span [lo, hi] along x (metres, 0 = the grasp centre); the
     fingers close on that span, so its middle should be the grasp centre: off-centre = |lo + hi| / 2
-    (inf when no observed point is in the slab).
+    (inf when no observed point is in the slab). `pts`: `grasped_surface`.
     """
-    inst = next((i for i, n in observation.instance_names.items() if n == grasp.object_name), None)
-    pts = object_surface(observation, inst) if inst is not None else np.zeros((0, 3))
     if pts.shape[0] == 0:
         return float("inf"), float("nan"), float("nan"), 0
     T = np.asarray(grasp.T_world_grasp, dtype=np.float64)
@@ -250,11 +245,10 @@ def grasp_hold(grasp: Grasp, observation: Observation, slab_half_width: float = 
     return abs(lo + hi) / 2.0, lo, hi, int(inside.sum())
 
 
-def contact_distance(grasp: Grasp, observation: Observation) -> float:
-    """Distance from the nearer of the grasp's contacts to its object's nearest observed point (m; inf
-    without points). An antipodal grasp found on the object has a contact on what was seen of it."""
-    inst = next((i for i, n in observation.instance_names.items() if n == grasp.object_name), None)
-    pts = object_surface(observation, inst) if inst is not None else np.zeros((0, 3))
+def contact_distance(grasp: Grasp, pts: np.ndarray) -> float:
+    """Distance from the nearer of the grasp's contacts to its object's nearest observed point `pts`
+    (`grasped_surface`; m, inf without points). An antipodal grasp found on the object has a contact on
+    what was seen of it."""
     contacts = np.asarray(grasp.contacts, dtype=np.float64).reshape(-1, 3)
     if pts.shape[0] == 0 or contacts.shape[0] == 0:
         return float("inf")

@@ -25,7 +25,7 @@ class StoredTrial:
     """The outputs of one session (or one selection version of it) by stage; absent stages are missing."""
 
     session_id: str
-    path: Path
+    path: Path | None  # None for a trial held in memory that no session stores
     task: str
     seed: int
     config: Any  # PipelineConfig
@@ -41,6 +41,13 @@ class StoredTrial:
     def get(self, stage: str) -> Any:
         """The output of `stage`, None when it did not run (or is not stored)."""
         return self.outputs.get(stage)
+
+    def accepted_track(self) -> tuple[Any, int | None]:
+        """(the accepted rollout's lifted tracks, its index); (None, None) when nothing was accepted, and
+        (None, i) when rollout i was accepted but its tracks are not loaded."""
+        sel, lifted = self.get("selection"), self.get("depth")
+        acc = sel.selection.accepted if sel is not None else None
+        return (lifted.get(acc) if lifted is not None and acc is not None else None), acc
 
 
 def _parse(spec: str) -> tuple[str, int | None]:

@@ -33,6 +33,7 @@ import numpy as np
 from emboalign_viz.review.signals import (
     contact_distance,
     grasp_hold,
+    grasped_surface,
     image_still_depth_moving,
     moving_object,
     object_motion,
@@ -60,6 +61,7 @@ FIT_RESIDUAL_BAD = 0.02  # m: the retarget's per-frame rigid-fit residual
 PENETRATION_BAD = 0.005  # m: the executor's own rule for a body entering another
 STATIC_TRAVEL = 0.01  # m: an object whose centroid travels less is static in that rollout
 OTHER_SCORE = 0.3
+DEFAULT_EPS = PipelineConfig().eps  # "does the task": the pipeline's own default eps, whatever eps a run used
 # The stage outputs the rules read (what a stored session needs to load for its triage).
 TRIAGE_STAGES = ("observation", "keypoints", "constraints", "plausibility", "tracking", "depth", "selection",
                  "grasp", "retarget", "optimize", "execute")
@@ -102,13 +104,6 @@ def _outcome(stored: StoredTrial) -> str:
     if sel is not None and sel.selection.accepted is None:
         return "nothing-accepted"
     return "not-run"
-
-
-def _accepted_track(stored: StoredTrial):
-    """The lifted tracks of the rollout that was followed (None when nothing was accepted or lifted)."""
-    lifted, sel = stored.get("depth"), stored.get("selection")
-    acc = sel.selection.accepted if sel is not None else None
-    return (lifted.get(acc) if lifted is not None and acc is not None else None), acc
 
 
 def _depth_rules(stored: StoredTrial) -> list[Evidence]:
@@ -168,8 +163,9 @@ def _referring_rules(stored: StoredTrial, all_motions: dict[int, list]) -> list[
         return []
     out = []
     refs = program_refs(prog, kp, obs.instance_names)
+    violated = {ref.constraint: _violated(stored, ref.constraint) for ref in refs}
     for ref in refs:
-        n_v, n, vals = _violated(stored, ref.constraint)
+        n_v, n, vals = violated[ref.constraint]
         hurts = n > 0 and n_v >= max(1, (n + 1) // 2)
         for ks, what in ((ref.unnamed_reads, f"on {', '.join(sorted({kp.object_names[k] for k in ref.unnamed_reads}))}, "
                                               f"which its docstring does not name (it names "
@@ -205,7 +201,7 @@ def _referring_rules(stored: StoredTrial, all_motions: dict[int, list]) -> list[
         static = {n for n in names if 3 * sum(m.travel <= STATIC_TRAVEL for ms in all_motions.values() for m in ms
                                                if m.name == n) >= 2 * len(all_motions)}
         for ref in refs:
-            n_v, n, vals = _violated(stored, ref.constraint)
+            n_v, n, vals = violated[ref.constraint]
             if n < 3 or 3 * n_v < 2 * n or not ref.read_objects or not set(ref.read_objects) <= static:
                 continue
             med = float(np.median(vals))
@@ -222,7 +218,7 @@ def _referring_rules(stored: StoredTrial, all_motions: dict[int, list]) -> list[
         extra = [k for k in ref.reads if ref.named_keypoints and k not in ref.named_keypoints]
         missing = [k for k in ref.named_keypoints if k not in ref.reads]
         if extra and missing:
-            n_v, n, _ = _violated(stored, ref.constraint)
+            n_v, n, _ = violated[ref.constraint]
             out.append(Evidence("vlm-keypoint-referring", "constraints",
                                 f"{ref.constraint}'s docstring names keypoint{'s' if len(ref.named_keypoints) > 1 else ''} "
                                 f"{', '.join(map(str, ref.named_keypoints))}, but its code reads "
@@ -241,9 +237,10 @@ def _video_rules(stored: StoredTrial, motions: dict[int, list], depth_score: flo
     g = prog.grasp_keypoint if prog is not None else None
     gname = kp.object_names[g] if (kp is not None and g is not None and 0 <= g < kp.count) else None
     keep = 1.0 - depth_score  # a depth error deforms and moves lifted keypoints too
-    track, r = _accepted_track(stored)
+    track, r = stored.accepted_track()
     if track is not None:
-        vis = f" while s_vis stays low ({s_vis[r]:.4g}, rank 0 of the lifted)" if s_vis is not None else ""
+        rank = next((d.rank for d in sel.selection.decisions if d.rollout == r), None)
+        vis = f" while s_vis stays low ({s_vis[r]:.4g}, rank {rank})" if s_vis is not None else ""
         for m in motions.get(r, []):
             if m.jump > max(JUMP_MIN, JUMP_RATIO * m.typical_step):
                 out.append(Evidence("video-generation-quality", "tracking",
@@ -268,7 +265,7 @@ def _video_rules(stored: StoredTrial, motions: dict[int, list], depth_score: flo
                                 f"{gname}, the object the program grasps", keep * 0.8, rollout=r,
                                 keypoints=mover.keypoints))
         cost = sel.cost(r) if sel is not None else None
-        default_eps = PipelineConfig().eps
+        default_eps = DEFAULT_EPS
         if cost is not None and math.isfinite(cost.total) and cost.total > default_eps:
             worst = max(cost.violations, key=lambda v: v.cost, default=None)
             what = "" if worst is None else (f": {worst.constraint} violated by up to {worst.max_value * 100:.1f} cm at "
@@ -289,8 +286,9 @@ def _retarget_rules(stored: StoredTrial, outcome: str, depth_score: float) -> li
     out = []
     grasp, obs = stored.get("grasp"), stored.get("observation")
     if grasp is not None and obs is not None:
-        off, lo, hi, n = grasp_hold(grasp, obs)
-        touch = contact_distance(grasp, obs)
+        pts = grasped_surface(grasp, obs)
+        off, lo, hi, n = grasp_hold(grasp, pts)
+        touch = contact_distance(grasp, pts)
         mid = np.asarray(grasp.contacts, dtype=np.float64).reshape(-1, 3).mean(axis=0)
         tcp_off = float(np.linalg.norm(np.asarray(grasp.T_world_grasp)[:3, 3] - mid))
         if not math.isfinite(off):
@@ -335,7 +333,7 @@ def _retarget_rules(stored: StoredTrial, outcome: str, depth_score: float) -> li
     if outcome == "failure" and sel is not None and opt is not None and sel.selection.accepted is not None:
         cost = sel.cost(sel.selection.accepted)
         end = float(np.sum(opt.trace.constraint_costs[-1]))
-        eps = PipelineConfig().eps
+        eps = DEFAULT_EPS
         if cost is not None and cost.total <= eps and end <= eps and held is not False and not gripper_hits:
             out.append(Evidence("vlm-keypoint-referring", "execute",
                                 f"the accepted rollout meets eps ({cost.total:.3g}), the optimized trajectory keeps "

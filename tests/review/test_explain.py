@@ -128,7 +128,7 @@ def lifted_trial():
 
 def _now(tr):
     res = tr.outputs["selection"]
-    return explain(res, tr.outputs["plausibility"].plausibility, tr.program)
+    return explain(res, tr.program)
 
 
 def _apply(tr, **edit):

@@ -8,8 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from emboalign_viz.bench.triage import RadialWarpDepth, _stored, inject, wrong_keypoint_program
-from emboalign_viz.review.signals import grasp_hold, object_motion, program_refs
+from emboalign_viz.bench.triage import RadialWarpDepth, inject, wrong_keypoint_program
+from emboalign_viz.review.live import stored_from_trial as _stored
+from emboalign_viz.review.signals import grasp_hold, grasped_surface, object_motion, program_refs
 from emboalign_viz.review.triage import _depth_rules, _retarget_rules, _video_rules, triage
 from pipeline.core.config import TASKS, PipelineConfig
 from pipeline.graph.trial import Trial
@@ -89,11 +90,11 @@ def test_grasp_rule_measures_the_offset_it_was_given(base):
     from dataclasses import replace
 
     g, obs = base.outputs["grasp"], base.outputs["observation"]
-    off, lo, hi, n = grasp_hold(g, obs)
+    off, lo, hi, n = grasp_hold(g, grasped_surface(g, obs))
     assert off < 0.01 and lo < 0 < hi and n > 20  # the sampler's grasp closes on the object's middle
     T = np.array(g.T_world_grasp)
     T[:3, 3] += 0.03 * T[:3, 0]
-    off2, *_ = grasp_hold(replace(g, T_world_grasp=T), obs)
+    off2, *_ = grasp_hold(replace(g, T_world_grasp=T), grasped_surface(g, obs))
     assert off2 == pytest.approx(0.03 + off, abs=0.012)
     moved = dict(_stored(base, "moved").outputs)
     moved["grasp"] = replace(g, T_world_grasp=T)

@@ -214,7 +214,7 @@ class ComparePanel:
             if len(p) >= 2:
                 self._put(key, self.scene.add_spline_catmull_rom(f"{self.prefix}/{key}", points=p, color=color,
                                                                  thickness=3.0, thickness_units="screen"))
-        tr = self._accepted_track(b)
+        tr, _ = b.accepted_track()
         if tr is not None:
             xyz = np.asarray(tr.xyz, dtype=np.float32)
             segs = np.stack([xyz[:-1], xyz[1:]], axis=2).reshape(-1, 2, 3)
@@ -222,12 +222,6 @@ class ComparePanel:
             if len(segs):
                 self._put("tracks", self.scene.add_line_segments(f"{self.prefix}/tracks", points=segs, colors=B_TRACK_RGB,
                                                                  thickness=1.5, thickness_units="screen"))
-
-    @staticmethod
-    def _accepted_track(st: StoredTrial):
-        sel, lifted = st.get("selection"), st.get("depth")
-        acc = sel.selection.accepted if sel is not None else None
-        return None if acc is None or lifted is None else lifted.get(acc)
 
     def _rollout_cost(self, st: StoredTrial) -> np.ndarray | None:
         sel, prog = st.get("selection"), st.get("constraints")
@@ -256,7 +250,7 @@ class ComparePanel:
         if self.other is None or self.diff is None:
             return
         t = int(self.state.client(self.client_id).frame)
-        tr = self._accepted_track(self.other)
+        tr, _ = self.other.accepted_track()
         if tr is not None:
             pts = np.asarray(tr.xyz[min(t, tr.xyz.shape[0] - 1)], dtype=np.float32)
             pts = pts[np.isfinite(pts).all(axis=1)]

@@ -33,8 +33,6 @@ def badge(why: RolloutWhy | None) -> str:
         return f"margin {why.margin:.2g}"
     if why.blocked_by is not None:
         return f"behind #{why.blocked_by}"
-    if any(a.kind == "disable" for a in why.actions) and (why.accept_eps is None or why.accept_eps > 10 * why.cost):
-        return f"off {why.dominant[-11:]}" if why.dominant else "toggle"
     if why.accept_eps is not None:
         return f"eps>={why.accept_eps:.2g}"
     return ""
