@@ -32,6 +32,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from pipeline.core import types as t
+from pipeline.execute.base import verdict_word
 
 APPLICATION_ID = "emboalign_viz"
 FRAME = "frame"  # timeline of rollout and trajectory frames
@@ -302,9 +303,13 @@ def log_opt_trace(rec: rr.RecordingStream, trace: t.OptTrace) -> None:
 
 def log_verdict(rec: rr.RecordingStream, verdict: t.Verdict) -> None:
     """The trial outcome with its source and measured numbers."""
-    rows = "\n".join(f"| {k} | {v} |" for k, v in verdict.details.items())
-    text = (f"# {'SUCCESS' if verdict.success else 'FAILURE'} ({verdict.source})\n\n{verdict.reason}\n\n"
-            f"| measure | value |\n|---|---|\n{rows}")
+    word = verdict_word(verdict)
+    rows = "\n".join(f"| {k} | {v} |" for k, v in verdict.details.items() if k != "preflight")
+    checks = "\n".join(f"- {'ok' if c['ok'] else 'FAIL'} {c['name']}: {c['detail']}"
+                       for c in verdict.details.get("preflight", []))
+    text = (f"# {word} ({verdict.source})\n\n{verdict.reason}\n\n"
+            f"| measure | value |\n|---|---|\n{rows}" + (f"\n\n## Pre-flight\n\n{checks}" if checks else ""))
     rec.log(VERDICT, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
-    rec.log(DECISIONS, rr.TextLog(f"verdict ({verdict.source}): {'success' if verdict.success else 'failure'}"
-                                  f" - {verdict.reason}", level="INFO" if verdict.success else "ERROR"))
+    good = word in ("SUCCESS", "PLAN OK")
+    rec.log(DECISIONS, rr.TextLog(f"verdict ({verdict.source}): {word.lower()} - {verdict.reason}",
+                                  level="INFO" if good else ("WARN" if word == "NOT JUDGED" else "ERROR")))

@@ -14,12 +14,14 @@ from typing import Any
 
 import numpy as np
 
+from emboalign_viz.app.restore import scene_name
 from emboalign_viz.progress import TerminalProgress
 from emboalign_viz.store import SessionStore
 from pipeline.constraints import export_rekep, import_rekep, parse_program
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.core.types import STAGES
+from pipeline.execute import is_judged, verdict_word
 from pipeline.graph import StageRecord, Trial
 from pipeline.graph.backends import apply_choice
 
@@ -34,7 +36,7 @@ def resolve_store(store: Path | None) -> Path:
 
 def config_from_args(args) -> PipelineConfig:
     """The PipelineConfig an argparse namespace of `run` asks for (validated)."""
-    cfg = PipelineConfig(task=args.task, seed=args.seed)
+    cfg = PipelineConfig(task=args.task or "stack", seed=0 if args.seed is None else args.seed)
     changes: dict[str, Any] = {}
     if args.n is not None:
         changes["n_rollouts"] = args.n
@@ -103,8 +105,9 @@ class SessionRecorder:
                 self._resave_on_demand()
         elif record.state == "failed":
             s.save_output(record.stage, None, state="failed", error=record.error, **common)
-        elif record.state in ("skipped", "cancelled"):
-            s.save_output(record.stage, None, state="not-run", note=f"{record.state}: {record.note}",
+        elif record.state in ("skipped", "cancelled", "needs-input"):
+            word = "needs input" if record.state == "needs-input" else record.state
+            s.save_output(record.stage, None, state="not-run", note=f"{word}: {record.note}",
                           **{k: v for k, v in common.items() if k != "note"})
         if self.progress is not None and record.state != "running":
             extra = f" ({record.note})" if record.note else ""
@@ -173,6 +176,9 @@ class SessionRecorder:
 
 def summarize(trial: Trial, session=None, wall_s: float | None = None) -> dict[str, Any]:
     """What a headless run reports (and what --json prints)."""
+    scene = None
+    if getattr(trial, "imported", False) and session is not None:
+        scene = scene_name(session)
     sel = trial.outputs.get("selection")
     rejected = []
     accepted = None
@@ -194,10 +200,14 @@ def summarize(trial: Trial, session=None, wall_s: float | None = None) -> dict[s
         obj_init, obj_opt = float(opt.trace.objective[0]), float(opt.trace.objective[-1])
     ex = trial.outputs.get("execute")
     success = None
-    verdict_reason = ""
+    verdict_reason = verdict_source = verdict_text = ""
+    plan = None
     if ex is not None and trial.state("execute") in ("done", "reused"):
-        success = bool(ex.verdict.success)
-        verdict_reason = ex.verdict.reason
+        v = ex.verdict
+        success = bool(v.success) if is_judged(v) else None  # a plan-only verdict does not judge the task
+        verdict_reason, verdict_source, verdict_text = v.reason, v.source, verdict_word(v)
+        if "preflight" in v.details:
+            plan = {"ok": bool(v.details.get("plan_ok")), "checks": v.details["preflight"]}
     stages = {}
     for s in STAGES:
         r = trial.records.get(s)
@@ -206,8 +216,9 @@ def summarize(trial: Trial, session=None, wall_s: float | None = None) -> dict[s
             "note": r.note, "error": r.error}
     return {
         "session": None if session is None else str(session.path),
-        "task": trial.config.task,
+        "task": None if getattr(trial, "imported", False) else trial.config.task,
         "seed": trial.config.seed,
+        "scene": scene,
         "instruction": trial.outputs["observation"].instruction if "observation" in trial.outputs else "",
         "accepted": accepted,
         "rejected": rejected,
@@ -218,6 +229,9 @@ def summarize(trial: Trial, session=None, wall_s: float | None = None) -> dict[s
         "objective_opt": obj_opt,
         "success": success,
         "verdict": verdict_reason,
+        "verdict_source": verdict_source,
+        "verdict_word": verdict_text,
+        "preflight": plan,
         "backends": {s: v["backend"] for s, v in stages.items() if v is not None and v["backend"]},
         "diagnostics": diagnostics,  # beyond the paper; used for selection only with --use-diagnostics
         "stages": stages,
@@ -227,8 +241,9 @@ def summarize(trial: Trial, session=None, wall_s: float | None = None) -> dict[s
 
 def format_summary(summary: dict[str, Any]) -> str:
     """The human-readable end of `emboalign-viz run`."""
-    lines = ["", f"session   {summary['session']}", f"task      {summary['task']} (seed {summary['seed']}): "
-             f"{summary['instruction']}"]
+    where = (f"scene     {summary['scene']} (imported)" if summary.get("task") is None
+             else f"task      {summary['task']} (seed {summary['seed']})")
+    lines = ["", f"session   {summary['session']}", f"{where}: {summary['instruction']}"]
     acc = summary["accepted"]
     lines.append(f"accepted  {'none' if acc is None else f'rollout {acc}'} (eps = {summary['eps']:g})")
     diag = summary.get("diagnostics", {})
@@ -247,9 +262,15 @@ def format_summary(summary: dict[str, Any]) -> str:
                      f"(objective {summary['objective_init']:.4g} -> {summary['objective_opt']:.4g})")
     else:
         lines.append("cost      optimization did not run")
-    succ = summary["success"]
-    lines.append(f"verdict   {'not executed' if succ is None else ('SUCCESS' if succ else 'FAILURE')}"
-                 f"{': ' + summary['verdict'] if summary['verdict'] else ''}")
+    word = summary.get("verdict_word") or "not executed"
+    source = f" ({summary['verdict_source']})" if summary.get("verdict_source") else ""
+    lines.append(f"verdict   {word}{source}{': ' + summary['verdict'] if summary['verdict'] else ''}")
+    for c in (summary.get("preflight") or {}).get("checks", []):
+        if not c["ok"]:
+            lines.append(f"  pre-flight {c['name']}: {c['detail']}")
+    for s, st in summary.get("stages", {}).items():
+        if st is not None and st["state"] == "needs-input":
+            lines.append(f"needs     {s}: {st['note']}")
     lines.append("backends  " + ", ".join(f"{k}={v}" for k, v in summary["backends"].items()))
     if summary.get("wall_s") is not None:
         lines.append(f"wall      {summary['wall_s']:.1f} s")
@@ -314,7 +335,7 @@ def run_headless(
             if stage == "rollouts" and trial.sim_private is not None:
                 session.save_eval_only("sim_private", trial.sim_private.to_dict())
         ex = trial.outputs.get("execute")
-        if ex is not None and trial.state("execute") == "done":
+        if ex is not None and trial.state("execute") == "done" and is_judged(ex.verdict):
             session.add_verdict(ex.verdict)
         if trial_hook is not None:
             trial_hook(trial, session)

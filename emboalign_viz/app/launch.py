@@ -1,6 +1,8 @@
 """What `emboalign-viz demo | open | app` call: start the server, build the store, print the URL.
 
-Each command function blocks until Ctrl-C unless `block=False` (tests), and returns the `App`.
+Each command function blocks until Ctrl-C unless `block=False` (tests), and returns the `App`. The
+Scene setup tab reads files only from under the session store and the `data_roots` (`--data-root`),
+and segments with SAM when `sam_checkpoint` (`--sam-checkpoint`, else $EMBOALIGN_SAM_CHECKPOINT) is set.
 """
 
 from __future__ import annotations
@@ -10,13 +12,14 @@ import sys
 import threading
 import warnings
 from pathlib import Path
-from typing import TextIO
+from typing import Sequence, TextIO
 
 import viser
 
 from emboalign_viz.app.opening import demo_state, open_state
 from emboalign_viz.app.robot_link import new_token
 from emboalign_viz.app.server import App, serve
+from emboalign_viz.app.setup_actions import SetupOptions
 from emboalign_viz.examples import example as failure_example
 from emboalign_viz.runner import resolve_store
 from emboalign_viz.store import SessionStore
@@ -82,7 +85,7 @@ def _wait_forever(app: App) -> None:
 
 def demo(task: str = "stack", seed: int = 0, host: str = LOCALHOST, port: int = DEFAULT_PORT,
          store: Path | None = None, *, block: bool = True, out: TextIO | None = None,
-         example: str | None = None) -> App:
+         example: str | None = None, data_roots: Sequence[Path] = (), sam_checkpoint: str | None = None) -> App:
     """`emboalign-viz demo`: a fresh session on the embedded tabletop (or the failure-mode `example`),
     served with the "Sessions" folder, from which the other failure-mode examples open in one click."""
     out = out or sys.stdout
@@ -97,7 +100,8 @@ def demo(task: str = "stack", seed: int = 0, host: str = LOCALHOST, port: int = 
         server.stop()
         raise
     app = serve(state, server, url=url, picker=lambda: SessionStore(root),
-                dispatch_token=dispatch_token_for(host, out))
+                dispatch_token=dispatch_token_for(host, out),
+                setup=SetupOptions.build(data_roots, sam_checkpoint, host=host))
     out.write(f"session {state.session.path}\nopen {url}\n")
     out.flush()
     if block:
@@ -107,7 +111,7 @@ def demo(task: str = "stack", seed: int = 0, host: str = LOCALHOST, port: int = 
 
 def open_session(path: Path | str, host: str = LOCALHOST, port: int = DEFAULT_PORT, *,
                  rollout: int | None = None, frame: int | None = None, block: bool = True,
-                 out: TextIO | None = None) -> App:
+                 out: TextIO | None = None, data_roots: Sequence[Path] = (), sam_checkpoint: str | None = None) -> App:
     """`emboalign-viz open SESSION_DIR`: serve a stored session (stages that never ran show as not run)."""
     out = out or sys.stdout
     state = open_state(path)
@@ -117,7 +121,8 @@ def open_session(path: Path | str, host: str = LOCALHOST, port: int = DEFAULT_PO
         state.close()
         raise
     app = serve(state, server, url=url, initial_rollout=rollout, initial_frame=frame,
-                dispatch_token=dispatch_token_for(host, out))
+                dispatch_token=dispatch_token_for(host, out),
+                setup=SetupOptions.build(data_roots, sam_checkpoint, host=host))
     out.write(f"session {state.session.path}\nopen {url}\n")
     out.flush()
     if block:
@@ -126,13 +131,14 @@ def open_session(path: Path | str, host: str = LOCALHOST, port: int = DEFAULT_PO
 
 
 def app(store: Path | None = None, host: str = LOCALHOST, port: int = DEFAULT_PORT, *, block: bool = True,
-        out: TextIO | None = None) -> App:
+        out: TextIO | None = None, data_roots: Sequence[Path] = (), sam_checkpoint: str | None = None) -> App:
     """`emboalign-viz app`: a session picker over the store; a picked session opens in place."""
     out = out or sys.stdout
     root = resolve_store(store)
     server, url = start_server(host, port, out=out)
     application = serve(None, server, url=url, picker=lambda: SessionStore(root),
-                        dispatch_token=dispatch_token_for(host, out))
+                        dispatch_token=dispatch_token_for(host, out),
+                        setup=SetupOptions.build(data_roots, sam_checkpoint, host=host))
     out.write(f"store {root}\nopen {url}\n")
     out.flush()
     if block:

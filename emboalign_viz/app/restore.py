@@ -7,21 +7,37 @@ rebuild a session with. It only reads the session; nothing here writes to it.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
+from pathlib import Path
+from typing import Any, Collection
 
 import numpy as np
 
 from emboalign_viz.store.schema import SessionError
+from pipeline.constraints.imported import NAME as ANSWER_BACKEND
+from pipeline.constraints.imported import ImportedAnswer
 from pipeline.core.types import STAGES
 from pipeline.depth.files import FileDepth
+from pipeline.depth.imported import NAME as TRACKS3D_BACKEND
+from pipeline.depth.imported import ImportedTracks3D
 from pipeline.graph import UPSTREAM, StageRecord, Trial
 from pipeline.graph import fingerprint_of as _fingerprint
 from pipeline.graph.backends import BackendChoice, apply_choice, restore_former_embedded
+from pipeline.plausibility.imported import NAME as SCORES_BACKEND
+from pipeline.plausibility.imported import ImportedScores
 from pipeline.rollouts.folder import FolderVideos
+from pipeline.tracking.imported import NAME as TRACKS2D_BACKEND
+from pipeline.tracking.imported import ImportedTracks2D
 
 # Where `emboalign-viz import` stores how the rollout videos were resampled and where they and their
 # depth files live; an imported session's later stages read them back from there.
 ROLLOUTS_JSON = "import/rollouts.json"
+# The stage outputs `emboalign-viz import` copied into the session (2D / 3D tracks, s_vis scores, the VLM's
+# answer) and the list of them, each stage with its import:... backend (docs/import.md).
+STAGES_JSON = "import/stages.json"
+TRACKS2D_NPZ = "import/tracks2d.npz"
+TRACKS3D_NPZ = "import/tracks3d.npz"
+SCORES_JSON = "import/scores.json"
+VLM_ANSWER_TXT = "import/vlm_answer.txt"
 
 
 def trial_from_session(session, *, sandbox: Any = None) -> Trial:
@@ -43,11 +59,12 @@ def trial_from_session(session, *, sandbox: Any = None) -> Trial:
     if world is None and session.latest_record("observation", "done") is not None:
         observation = session.load_output("observation")
     trial = Trial(config, world=world, observation=observation, sandbox=sandbox)
+    trial.camera_framed = world is None and bool(session.manifest.get("camera_framed", False))
     if session.backends:  # the backends the session was run with (loaded when a stage needs them)
         try:
             apply_choice(trial, BackendChoice.from_dict(session.backends))
         except ValueError as e:
-            raise SessionError(f"{session.path / 'manifest.json'}: backends: {e}")
+            raise SessionError(str(session.path / "manifest.json"), "backends", str(e)) from None
     recorded = {stage: rec.backend for stage in ("plausibility", "tracking")
                 if (rec := session.latest_record(stage, "done")) is not None}
     restore_former_embedded(trial, recorded)  # an older session keeps the embedded backends it was run with
@@ -62,24 +79,22 @@ def trial_from_session(session, *, sandbox: Any = None) -> Trial:
 
 
 def _restore_records(session, trial: Trial) -> None:
-    """Load every stage's latest done output into `trial`, in stage order, until one is missing."""
+    """Load every stage's latest done output into `trial`, in stage order, when every stage it reads
+    (`UPSTREAM`) was loaded: rollouts come back without a program, since they do not read one."""
     stale = stale_in_session(session)
-    done_so_far = True
+    loaded: set[str] = set()
     for stage in STAGES:
         latest = session.latest_record(stage)
         done = session.latest_record(stage, "done")
-        if latest is None or not done_so_far:
-            done_so_far = False
+        if latest is None or any(u not in loaded for u in UPSTREAM[stage]):
             continue
         if latest.state == "failed" and (done is None or latest.version > done.version):
             trial.records[stage] = StageRecord(
                 stage=stage, state="failed", backend=latest.backend, params=dict(latest.params),
                 fingerprint=trial.fingerprint(stage), duration_s=latest.duration_s, version=latest.version,
                 error=latest.error, note=latest.note)
-            done_so_far = False
             continue
         if done is None:
-            done_so_far = False
             continue
         try:
             output = session.load_output(stage, done.version)
@@ -88,14 +103,15 @@ def _restore_records(session, trial: Trial) -> None:
                 stage=stage, state="failed", backend=done.backend, params=dict(done.params),
                 fingerprint=trial.fingerprint(stage), duration_s=0.0, version=done.version,
                 error=f"stored output unreadable: {e}")
-            done_so_far = False
             continue
         programs = None
         if stage == "constraints":
             programs = [output if r.version == done.version else session.load_output(stage, r.version)
                         for r in session.records("constraints") if r.state == "done"]
         rec = trial.restore(stage, output, backend=done.backend, version=done.version, duration_s=done.duration_s,
+                            params=dict(done.params),
                             note=(done.note + "; " if done.note else "") + "loaded from the session", programs=programs)
+        loaded.add(stage)
         if stage in stale:
             # Keep the output (it is what was computed) but show it as stale: its inputs changed after it ran.
             trial.records[stage] = replace(rec, fingerprint="stale:" + (done.inputs or ""),
@@ -136,14 +152,61 @@ def stale_in_session(session) -> dict[str, str]:
     return out
 
 
-def restore_import_backends(session, trial: Trial) -> bool:
-    """Re-create an imported session's video and depth backends on a rebuilt trial; False if none."""
-    if not (session.path / ROLLOUTS_JSON).is_file():
-        return False
-    data = session.load_json(ROLLOUTS_JSON)
-    trial.backends.video = FolderVideos(data["folder"])
-    if data.get("depth_folder"):
-        trial.backends.depth = FileDepth(data["depth_folder"], order=data.get("depth_order"))
+def restore_import_backends(session, trial: Trial, *, skip: Collection[str] = ()) -> bool:
+    """Re-create an imported session's backends on a rebuilt trial; False if it has none.
+
+    The videos and depth files from ``import/rollouts.json`` (`FolderVideos`, `FileDepth`), then the
+    stage outputs listed in ``import/stages.json`` from the copies the session keeps: 2D tracks
+    (`ImportedTracks2D`), 3D tracks (`ImportedTracks3D`, also the tracker when no 2D tracks were given),
+    scores (`ImportedScores`), the VLM's answer (`ImportedAnswer`). Their names are the ones the stages
+    ran with, so the stored outputs stay current (not stale) and the later stages run with no model.
+    `skip` names the stages (`BackendChoice` fields: "video", "depth", "tracking", "plausibility",
+    "vlm") whose backend is left as the trial has it (another backend was chosen for them).
+    """
+    found = False
+    if (session.path / ROLLOUTS_JSON).is_file():
+        data = session.load_json(ROLLOUTS_JSON)
+        if "video" not in skip:
+            trial.backends.video = FolderVideos(data["folder"])
+        if data.get("depth_folder") and "depth" not in skip:
+            trial.backends.depth = FileDepth(data["depth_folder"], order=data.get("depth_order"))
+        found = True
+    if not (session.path / STAGES_JSON).is_file():
+        return found
+    stages = session.load_json(STAGES_JSON).get("stages", {})
+    loaded: dict[str, Any] = {}
+
+    def arrays(rel: str) -> dict[str, np.ndarray]:
+        try:
+            with np.load(session.path / rel, allow_pickle=False) as z:
+                return {k: np.asarray(z[k]) for k in z.files}
+        except (OSError, ValueError, EOFError) as e:
+            raise SessionError(str(session.path / rel), "(file)", f"imported arrays unreadable: {e}") from None
+
+    def backend(entry: dict) -> Any:
+        name, rel = entry.get("backend"), entry.get("file", "")
+        if (name, rel) not in loaded:
+            try:
+                if name == TRACKS2D_BACKEND:
+                    loaded[name, rel] = ImportedTracks2D.from_arrays(arrays(rel))
+                elif name == TRACKS3D_BACKEND:
+                    loaded[name, rel] = ImportedTracks3D.from_arrays(arrays(rel))
+                elif name == SCORES_BACKEND:
+                    loaded[name, rel] = ImportedScores(s_vis=np.asarray(session.load_json(rel)["s_vis"], np.float64))
+                elif name == ANSWER_BACKEND:
+                    loaded[name, rel] = ImportedAnswer(raw_answer=session.load_text(rel), file=entry.get("source", ""))
+                else:
+                    raise SessionError(str(session.path / STAGES_JSON), "stages",
+                                       f"unknown imported backend {name!r}")
+            except (KeyError, ValueError) as e:
+                raise SessionError(str(session.path / rel), "(file)", f"imported {name}: {e}") from None
+        return loaded[name, rel]
+
+    fields = {"constraints": ("vlm", "vlm"), "plausibility": ("plausibility", "plausibility"),
+              "tracking": ("tracking", "tracker"), "depth": ("depth", "depth")}  # stage: (choice, Backends field)
+    for stage, entry in stages.items():
+        if stage in fields and fields[stage][0] not in skip:
+            setattr(trial.backends, fields[stage][1], backend(entry))
     return True
 
 
@@ -160,3 +223,15 @@ def session_calibrated(session, trial: Trial) -> bool:
     if obs is None or session.manifest.get("camera_framed", False):
         return False
     return not np.allclose(np.asarray(obs.camera.T_world_cam), np.eye(4))
+
+
+def scene_name(session) -> str:
+    """An imported session's scene name: the manifest's `scene`, else the folder of its RGB image."""
+    name = session.manifest.get("scene")
+    if name:
+        return str(name)
+    try:
+        rgb = session.load_json("import/scene.json").get("rgb")
+    except SessionError:  # no import record (an older or hand-made session)
+        rgb = None
+    return (Path(rgb).parent.name or Path(rgb).stem) if rgb else "imported scene"

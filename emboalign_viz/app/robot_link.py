@@ -17,13 +17,14 @@ from typing import Any, Callable
 import numpy as np
 
 from emboalign_viz.app.restore import session_calibrated
+from pipeline.execute.base import is_judged
 from pipeline.execute.controller import execution_from_dispatch
 from pipeline.robot import dispatch as dp
 from pipeline.robot.client import DobotClient
 from pipeline.robot.codes import ROBOT_MODES, alarm_meaning
 from pipeline.robot.model import Nova2Model
 from pipeline.robot.sim_loop import attach_tabletop
-from pipeline.robot.simulator import HOME_Q_RAD, SimController
+from pipeline.robot.simulator import HOME_Q_RAD, start_on_free_loopback
 
 Listener = Callable[[str], None]
 SOURCES = {"simulated controller": "simulated-controller", "real robot": "real-robot"}
@@ -145,18 +146,10 @@ class RobotLink:
             if self.holder is not None and self.holder != client_id:
                 return False, "another browser holds the robot: it must disconnect first"
             if self.sim is None:
-                last = None
-                for k in range(2, 250):
-                    try:
-                        sim = SimController(host=f"127.0.1.{k}")  # 127.0.0.x is left to tests
-                        sim.start()
-                    except OSError as e:
-                        last = e
-                        continue
-                    self.sim = sim
-                    break
-                if self.sim is None:
-                    return False, f"no free loopback address for the simulated controller ({last})"
+                try:
+                    self.sim = start_on_free_loopback()
+                except OSError as e:
+                    return False, str(e)
             host = self.sim.host
         return self.connect(client_id, host, kind="simulated controller")
 
@@ -326,7 +319,7 @@ class RobotLink:
         def job() -> None:
             ex = execution_from_dispatch(st.trial, record, SOURCES[kind], world=st.trial.world)
             st.trial.record_execution(ex, backend=f"dobot:{host}", note=f"{record.outcome} ({kind})")
-            if st.session is not None:
+            if st.session is not None and is_judged(ex.verdict):
                 st.session.add_verdict(ex.verdict)
 
         deadline = time.monotonic() + 120

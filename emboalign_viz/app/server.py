@@ -24,9 +24,13 @@ from emboalign_viz.app.panels.dispatch import DispatchPanel, LiveRobot
 from emboalign_viz.app.panels.keypoints import KeypointsPanel
 from emboalign_viz.app.panels.optimizer import OptimizerPanel
 from emboalign_viz.app.panels.rollouts import rollout_rows
+from emboalign_viz.app.panels.setup import SetupPanel
 from emboalign_viz.app.picker import SessionPicker
+from emboalign_viz.app.restore import scene_name
 from emboalign_viz.app.robot_link import RobotLink
+from emboalign_viz.app.setup_actions import SetupOptions
 from emboalign_viz.app.state import AppState
+from pipeline.core.types import STAGES
 
 PLAYBACK_TICK_S = 1.0 / 30.0
 
@@ -75,6 +79,10 @@ class ClientView:
                                  target=target, shared=app.shared)
         # The rollouts and their evidence get a window of their own, docked left of the scene.
         self.side_panel = gui.add_panel()
+        # An imported scene that still lacks input opens on Scene setup; otherwise that tab comes last.
+        setup_first = any(self.state.trial.missing_input(s) for s in STAGES)
+        if setup_first:
+            self._add_setup_tab(gui, target, client_id)
         with self.side_panel.add_tab("Rollouts", viser.Icon.MOVIE):
             self.rollouts = RolloutsPanel(gui, self.state, client_id, on_select=self.select_rollout,
                                           notify=self.notify)
@@ -95,6 +103,8 @@ class ClientView:
         with self.side_panel.add_tab("Robot", viser.Icon.ROBOT):
             self.robot = DispatchPanel(gui, target.scene, self.state, app.robot, client_id, self.notify,
                                        prefix=f"/client{client_id}")
+        if not setup_first:
+            self._add_setup_tab(gui, target, client_id)
         self.side_panel.dock_left()
         self.side_panel.set_width(480)
         self._lock = threading.RLock()
@@ -102,6 +112,12 @@ class ClientView:
         self.update_all()
         if app.initial_frame is not None:
             self.time.set_frame(app.initial_frame)
+
+    def _add_setup_tab(self, gui, target, client_id: int) -> None:
+        with self.side_panel.add_tab("Scene setup", viser.Icon.CHECKLIST):
+            self.setup = SetupPanel(gui, self.state, self.notify, self.app.setup_options,
+                                    fill_editor=lambda text: setattr(self.constraints.editor, "value", text),
+                                    scene=target.scene, prefix=f"/client{client_id}")
 
     # ---- store -> panels ----------------------------------------------------------------------
 
@@ -119,6 +135,8 @@ class ClientView:
             self.annotate.update()
         elif kind == "program" and self.state.edit_results:
             self.constraints.edit_applied(self.state.edit_results[-1])
+            with self._lock:
+                self.setup.update()
 
     def update_all(self) -> None:
         """Redraw every panel of this browser from the store."""
@@ -132,6 +150,7 @@ class ClientView:
             self.time.update()
             self.rollouts.update()
             self.keypoints.update()
+            self.setup.update()
             self.annotate.update()
             self.optimizer.update()
             self.scene.update()
@@ -213,7 +232,7 @@ class ClientView:
         """Stop listening to the store and take every panel of this view off the page."""
         self._unsubscribe()
         for p in (self.time, self.stages, self.rollouts, self.keypoints, self.annotate, self.constraints,
-                  self.optimizer, self.robot, self.scene, self.compare):
+                  self.optimizer, self.robot, self.scene, self.compare, self.setup):
             p.remove()
         self.session_folder.remove()
         self.side_panel.remove()
@@ -230,12 +249,14 @@ class App:
         initial_rollout, initial_frame: where new browsers start (from `open --rollout --frame`).
         dispatch_token: what the Robot tab asks for before dispatching (None: not asked; the app
             sets one when it is bound beyond loopback).
+        setup: the Scene setup tab's options (`--data-root`, SAM weights); None: from the environment.
     """
 
     def __init__(self, server: viser.ViserServer, state: AppState | None, *, url: str = "",
                  picker=None, initial_rollout: int | None = None, initial_frame: int | None = None,
-                 dispatch_token: str | None = None) -> None:
+                 dispatch_token: str | None = None, setup: SetupOptions | None = None) -> None:
         self.server = server
+        self.setup_options = setup or SetupOptions.build()
         self.robot = RobotLink(lambda: self.state, token=dispatch_token)
         self.live_robot = LiveRobot(server, self.robot)
         self.state = state
@@ -290,8 +311,12 @@ class App:
         instr = obs.instruction if obs is not None else ""
         sid = st.session.session_id if st.session is not None else "(not stored)"
         cfg = st.trial.config
-        return (f"**{sid}**  \ntask **{cfg.task}**, seed {cfg.seed}, N = {cfg.n_rollouts}, T = {cfg.n_frames}, "
-                f"eps = {cfg.eps:.4g}  \n_{instr}_")
+        params = f"N = {cfg.n_rollouts}, T = {cfg.n_frames}, eps = {cfg.eps:.4g}"
+        if st.trial.world is None:  # an imported scene: its own name, never the embedded task's defaults
+            where = scene_name(st.session) if st.session is not None else "imported scene"
+            framed = ", camera-framed (no calibration)" if getattr(st.trial, "camera_framed", False) else ""
+            return f"**{sid}**  \nscene **{where}** (imported{framed}), {params}  \n_{instr}_"
+        return f"**{sid}**  \ntask **{cfg.task}**, seed {cfg.seed}, {params}  \n_{instr}_"
 
     def view_for_server(self) -> ClientView:
         """A view on the server's own GUI and scene, as client -1 (tests drive it without a browser)."""
@@ -345,7 +370,7 @@ class App:
 
 def serve(state: AppState | None, server: viser.ViserServer, *, url: str = "", picker=None,
           initial_rollout: int | None = None, initial_frame: int | None = None,
-          dispatch_token: str | None = None) -> App:
+          dispatch_token: str | None = None, setup: SetupOptions | None = None) -> App:
     """Compose the app on an existing server and return it (the caller keeps the process alive)."""
     return App(server, state, url=url, picker=picker, initial_rollout=initial_rollout,
-               initial_frame=initial_frame, dispatch_token=dispatch_token)
+               initial_frame=initial_frame, dispatch_token=dispatch_token, setup=setup)

@@ -23,7 +23,9 @@ from emboalign_viz.app.program_edits import apply_edit
 from emboalign_viz.runner import SessionRecorder
 from pipeline.core.context import StageContext
 from pipeline.core.types import STAGE_TITLES, STAGES
+from pipeline.execute import is_judged
 from pipeline.graph import StageRecord, Trial
+from pipeline.graph.engine import error_sentence
 
 # What a listener is told changed: "stages" (records, running stage, progress), "outputs" (a stage
 # produced a new output: panels that show data redraw) or "closed".
@@ -162,10 +164,15 @@ class AppState:
         for s in STAGES:
             rec = self.trial.records.get(s)
             state = "running" if s == running else self.trial.state(s)
+            note = rec.note if rec is not None else ""
+            if state == "not-run":  # say before it runs what it will lack
+                missing = self.trial.missing_input(s)
+                if missing:
+                    state, note = "needs-input", missing
             out.append(StageRow(
                 stage=s, title=STAGE_TITLES[s], state=state,
                 backend=rec.backend if rec is not None else "",
-                note=rec.note if rec is not None else "",
+                note=note,
                 error=rec.error if rec is not None and state == "failed" else None,
                 duration_s=rec.duration_s if rec is not None else 0.0,
                 progress=frac if s == running else None,
@@ -307,10 +314,10 @@ class AppState:
                             self.trial.records.pop(s, None)
                     for s in STAGES:
                         rec = self._run_one(s)
-                        if rec.state in ("failed", "cancelled") or self._cancel.is_set():
+                        if rec.state in ("failed", "cancelled", "needs-input") or self._cancel.is_set():
                             break
             except Exception as e:  # never let the worker die: the error is shown, the app goes on
-                self.last_error = f"{type(e).__name__}: {e}"
+                self.last_error = error_sentence(job, e, what="This action")
             finally:
                 with self._lock:
                     self._busy = not self._jobs.empty()  # program edits queue up behind each other
@@ -343,7 +350,7 @@ class AppState:
             try:  # eps / lambda edits persist, so a reopened session and the report see the same parameters
                 self.session.set_config(self.trial.config)
             except Exception as e:
-                self.last_error = f"saving the edited parameters failed: {type(e).__name__}: {e}"
+                self.last_error = "saving the edited parameters failed: " + error_sentence("edit", e, what="Saving")
         with self._lock:
             self.edit_results.append(result)
         self._notify("program")
@@ -363,7 +370,7 @@ class AppState:
                 self.session.save_eval_only("sim_private", priv.to_dict())
         if stage == "execute" and rec.state == "done" and self.session is not None:
             ex = self.trial.outputs.get("execute")
-            if ex is not None:
+            if ex is not None and is_judged(ex.verdict):
                 self.session.add_verdict(ex.verdict)
         self._notify("outputs")
         return rec
@@ -386,7 +393,7 @@ class AppState:
             try:
                 self._recorder(record, output)
             except Exception as e:  # a store/log failure is shown; the trial keeps its output
-                self.last_error = f"saving {record.stage} failed: {type(e).__name__}: {e}"
+                self.last_error = f"saving {record.stage} failed: " + error_sentence(record.stage, e, what="Saving")
 
     def _ensure_recording(self) -> None:
         if self._rec is not None or self.session is None or self._recording_mode is None:

@@ -3,10 +3,13 @@
 `import_scene` is what the command calls and what tests call directly. It validates every input
 before anything is written, then creates a session and runs the stages the files answer through the
 usual `SessionRecorder`: observation, keypoints (when masks are given), the imported constraint
-program, rollouts (when a folder of videos is given). How the videos were resampled, and where the
-rollout videos and depth files live, is stored as ``import/rollouts.json``;
-`emboalign_viz.app.restore.restore_import_backends` reads it back so that a reopened session
-(`trial_from_session`) can run the later stages.
+program, rollouts (when a folder of videos is given), and the stages whose outputs a pipeline wrote
+elsewhere: the VLM's answer (constraints), s_vis scores (plausibility), 2D tracks (tracking), 3D tracks
+(depth and lifting), each served by an ``import:...`` backend. How the videos were resampled, and where
+the rollout videos and depth files live, is stored as ``import/rollouts.json``; the imported stage
+outputs are copied into the session (``import/stages.json`` says which, see `_stage_imports`).
+`emboalign_viz.app.restore.restore_import_backends` reads both back so that a reopened session
+(`trial_from_session`) can run the later stages with no model.
 """
 
 from __future__ import annotations
@@ -14,24 +17,38 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from emboalign_viz.app.restore import ROLLOUTS_JSON
+from emboalign_viz.app.restore import (
+    ROLLOUTS_JSON,
+    SCORES_JSON,
+    STAGES_JSON,
+    TRACKS2D_NPZ,
+    TRACKS3D_NPZ,
+    VLM_ANSWER_TXT,
+)
 from emboalign_viz.cli.common import backend_choice_from_args, print_json
 from emboalign_viz.progress import TerminalProgress
 from emboalign_viz.runner import SessionRecorder, load_program_file, resolve_store
 from emboalign_viz.store import SessionStore
+from emboalign_viz.store.atomic import atomic_write
+from pipeline.constraints.imported import load_answer
 from pipeline.core.config import PipelineConfig
 from pipeline.core.context import StageContext
 from pipeline.depth.files import FileDepth
+from pipeline.depth.imported import load_tracks3d
 from pipeline.graph.backends import apply_choice
 from pipeline.graph.trial import Trial
+from pipeline.keypoints import KeypointConfig, propose_keypoints
 from pipeline.observation.files import SceneImportError, depth_points, load_scene
+from pipeline.plausibility.imported import load_scores
 from pipeline.rollouts.folder import FolderVideos
+from pipeline.tracking.import_files import rollout_timings
+from pipeline.tracking.imported import load_tracks2d
 
 SCENE_JSON = "import/scene.json"
 
@@ -43,7 +60,8 @@ def cmd_import(args) -> int:
                           rollouts=args.rollouts, rollout_depth=args.rollout_depth, masks=args.masks,
                           constraints=args.constraints, store=args.store, frames=args.frames, seed=args.seed,
                           quiet_progress=False, sam_prompts=args.sam, sam_checkpoint=args.sam_checkpoint,
-                          backends=backend_choice_from_args(args))
+                          backends=backend_choice_from_args(args), tracks2d=args.tracks2d, tracks3d=args.tracks3d,
+                          scores=args.scores, vlm_answer=args.vlm_answer)
     sys.stdout.write(format_import(result) + "\n")
     if args.json:
         print_json(result)
@@ -71,6 +89,10 @@ def import_scene(
     sam_checkpoint: str | None = None,
     backends=None,
     sam_model=None,
+    tracks2d: str | Path | None = None,
+    tracks3d: str | Path | None = None,
+    scores: str | Path | None = None,
+    vlm_answer: str | Path | None = None,
 ) -> dict[str, Any]:
     """Import a scene into a new session and return the summary that ``--json`` prints.
 
@@ -88,6 +110,10 @@ def import_scene(
             (`pipeline.observation.sam`) instead of `masks`; sam_checkpoint: its weights (local path / HF cache).
         backends: a `pipeline.graph.backends.BackendChoice` for the later stages, stored in the session.
         sam_model: an already built SAM model (tests).
+        tracks2d, tracks3d, scores, vlm_answer: stage outputs a pipeline wrote elsewhere (formats in
+            docs/import.md): 2D tracks (tracking), 3D tracks (depth and lifting; they win over
+            `rollout_depth`), s_vis per video (plausibility), the VLM's raw answer (constraints, instead of
+            `constraints`). Copied into the session; their stages run here from them, with `import:` backends.
 
     Raises:
         SceneImportError (a ValueError) naming the file, the field and the fix, before any session exists.
@@ -114,26 +140,35 @@ def import_scene(
                                    "depth files without --rollouts: give the videos too")
         depth_backend = FileDepth(rollout_depth, order=_depth_order(Path(rollout_depth), stems))
         for i in range(len(probes)):
-            depth_backend.entry(i)
+            depth_backend.probe(i)  # opens each entry: its shape and readability, nothing resampled
     program = None
     if constraints is not None:
         if not Path(constraints).exists():
             raise SceneImportError(constraints, "constraints",
                                    "no such file or folder (a .py program or a ReKep folder)")
         program = load_program_file(Path(constraints))
+        if vlm_answer is not None:
+            raise SceneImportError(vlm_answer, "vlm answer", "give either --constraints or --vlm-answer, not both")
 
     defaults = PipelineConfig()
     cfg = PipelineConfig(seed=int(seed), width=int(W), height=int(H),
                          n_rollouts=len(probes) if probes else defaults.n_rollouts,
                          n_frames=int(frames) if frames is not None else defaults.n_frames)
     cfg.validate()
+    imported = _stage_imports(obs, probes, cfg, tracks2d=tracks2d, tracks3d=tracks3d, scores=scores,
+                              vlm_answer=vlm_answer, rollout_depth=rollout_depth)
 
     store_obj = SessionStore(resolve_store(None if store is None else Path(store)))
     session = store_obj.create(cfg, obs.instruction, tags=("imported",), task=None)
     if scene.camera_framed:
         session.set_camera_framed(True)
+    own = {k: v for k, v in (("video", videos), ("depth", depth_backend)) if v is not None}
+    own.update(imported.backends)  # what the files answer: the choices of these stages are not used
+    if backends is not None:
+        backends = replace(backends, **{_CHOICE[k]: "embedded" for k in own if k in _CHOICE})
     if backends is not None and not backends.is_embedded:
         session.set_backends(backends.to_dict())
+    _save_imports(session, imported)
     session.save_json(SCENE_JSON, {
         "rgb": str(Path(rgb).resolve()), "depth": str(Path(depth).resolve()), "depth_format": depth_format,
         "intrinsics": str(Path(intrinsics).resolve()),
@@ -147,24 +182,20 @@ def import_scene(
 
     progress = TerminalProgress(quiet=quiet_progress)
     trial = Trial(cfg, observation=obs)
-    if videos is not None:
-        trial.backends.video = videos
-    if depth_backend is not None:
-        trial.backends.depth = depth_backend
     if backends is not None and not backends.is_embedded:
-        apply_choice(trial, replace(backends, **({"video": "embedded"} if videos is not None else {}),
-                                    **({"depth": "embedded"} if depth_backend is not None else {})))
-        if videos is not None:
-            trial.backends.video = videos
-        if depth_backend is not None:
-            trial.backends.depth = depth_backend
+        apply_choice(trial, backends)
+    trial.backends = replace(trial.backends, **own)
     trial.on_record = SessionRecorder(trial, session, None, None if quiet_progress else progress)
     errors: list[str] = []
     try:
         if program is not None:
             source, meta = program
             trial.set_program(source, origin="import", backend=f"file:{Path(constraints).name}", metadata=meta)
-        todo = ["observation"] + (["keypoints"] if obs.instance_names else []) + (["rollouts"] if videos else [])
+        todo = (["observation"] + (["keypoints"] if obs.instance_names else [])
+                + (["constraints"] if vlm_answer is not None else []) + (["rollouts"] if videos else [])
+                + [s for s in ("plausibility", "tracking") if s in imported.records]
+                + (["depth"] if "depth" in imported.records or ("tracking" in imported.records and depth_backend)
+                   else []))
         for stage in todo:
             progress.begin(stage)
             rec = trial.run_stage(stage, StageContext(on_progress=progress))
@@ -201,10 +232,104 @@ def import_scene(
         "frames": int(cfg.n_frames),
         "resampling": ROLLOUTS_JSON if videos is not None else None,
         "backends": {s: r.backend for s, r in trial.records.items() if r.backend},
+        "imported": {s: r["backend"] for s, r in imported.records.items()},
+        "notes": list(imported.notes),
         "stages": {s: trial.state(s) for s in trial.records},
         "errors": errors,
         "wall_s": round(time.perf_counter() - t0, 3),
     }
+
+
+# The `BackendChoice` field of each `Backends` field an import can fill.
+_CHOICE = {"video": "video", "depth": "depth", "tracker": "tracking", "plausibility": "plausibility", "vlm": "vlm"}
+
+
+@dataclass(frozen=True)
+class _Imported:
+    """The stage outputs a pipeline wrote elsewhere, validated: their backends and what the session keeps."""
+
+    backends: dict[str, Any] = field(default_factory=dict)  # `Backends` field -> the import:... backend
+    records: dict[str, dict] = field(default_factory=dict)  # stage -> its entry of import/stages.json
+    files: dict[str, Any] = field(default_factory=dict)  # session path -> arrays (.npz), text or JSON
+    notes: tuple[str, ...] = ()
+
+
+def _stage_imports(obs, probes, cfg: PipelineConfig, *, tracks2d, tracks3d, scores, vlm_answer,
+                   rollout_depth) -> _Imported:
+    """Read and validate the imported stage outputs against the videos (N, T) and the keypoints (K).
+
+    The keypoints are proposed here as the keypoints stage will propose them (the same function on the
+    same observation), so that the tracks are checked before any session exists.
+    """
+    out = _Imported()
+    given = [(f, v) for f, v in (("vlm answer", vlm_answer), ("2d tracks", tracks2d), ("3d tracks", tracks3d),
+                                 ("scores", scores)) if v is not None]
+    if not given:
+        return out
+    needs_masks = [(f, v) for f, v in given if f != "scores"]
+    if needs_masks and not obs.instance_names:
+        f, v = needs_masks[0]
+        raise SceneImportError(v, f, "it refers to the keypoints, which are proposed on the object masks: give "
+                               "--masks or --sam")
+    if vlm_answer is not None:
+        answer = load_answer(vlm_answer)
+        out.backends["vlm"] = answer
+        out.records["constraints"] = {"backend": answer.name, "file": VLM_ANSWER_TXT, "source": answer.file}
+        out.files[VLM_ANSWER_TXT] = answer.raw_answer
+    per_video = [(f, v) for f, v in given if f != "vlm answer"]
+    if not per_video:
+        return out
+    if probes is None:
+        f, v = per_video[0]
+        raise SceneImportError(v, f, "one per rollout video, but there are none: give --rollouts DIR too")
+    names = [Path(p["file"]).stem for p in probes]
+    if scores is not None:
+        b = load_scores(scores, names)
+        out.backends["plausibility"] = b
+        out.records["plausibility"] = {"backend": b.name, "file": SCORES_JSON, "source": str(Path(scores).resolve())}
+        out.files[SCORES_JSON] = {"s_vis": [float(x) for x in b.s_vis], "names": names}
+    if tracks2d is None and tracks3d is None:
+        return out
+    kp = propose_keypoints(obs, KeypointConfig(), StageContext())
+    timings = rollout_timings(probes, cfg.n_frames, (cfg.width, cfg.height))
+    notes: list[str] = []
+    if tracks2d is not None:
+        b2, info = load_tracks2d(tracks2d, timings, kp.uv, (cfg.width, cfg.height))
+        out.backends["tracker"] = b2
+        out.records["tracking"] = {"backend": b2.name, "file": TRACKS2D_NPZ, "source": str(Path(tracks2d).resolve()),
+                                   **info}
+        out.files[TRACKS2D_NPZ] = b2.arrays()
+    if tracks3d is not None:
+        b3, info = load_tracks3d(tracks3d, timings, kp.xyz, kp.uv)
+        out.backends["depth"] = b3
+        src = str(Path(tracks3d).resolve())
+        out.records["depth"] = {"backend": b3.name, "file": TRACKS3D_NPZ, "source": src, **info}
+        out.files[TRACKS3D_NPZ] = b3.arrays()
+        if tracks2d is None:
+            out.backends["tracker"] = b3
+            out.records["tracking"] = {"backend": b3.name, "file": TRACKS3D_NPZ, "source": src,
+                                       "projected": True}
+            notes.append("tracking: the 3D tracks projected into the observation camera")
+        if rollout_depth is not None:
+            notes.append("depth: --rollout-depth is not used for lifting: the imported 3D tracks are the lifted "
+                         "tracks (3D tracks win)")
+    return replace(out, notes=tuple(notes))
+
+
+def _save_imports(session, imported: _Imported) -> None:
+    """Copy the imported stage outputs into the session (atomic writes) and list them in import/stages.json."""
+    if not imported.records:
+        return
+    for rel, value in imported.files.items():
+        path = session.path / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(value, str):
+            session.save_text(rel, value)
+        elif rel.endswith(".npz"):
+            atomic_write(path, lambda f, v=value: np.savez_compressed(f, **v))
+        else:
+            session.save_json(rel, value)
+    session.save_json(STAGES_JSON, {"stages": imported.records, "notes": list(imported.notes)})
 
 
 def _depth_order(folder: Path, stems: list[str] | None) -> list[str] | None:
@@ -227,6 +352,10 @@ def format_import(result: dict[str, Any]) -> str:
              f"program   {'none' if result['constraints'] is None else 'version ' + str(result['constraints'])}",
              f"rollouts  {result['rollouts']}" + (f" x {result['frames']} frames (resampling in "
                                                   f"{result['resampling']})" if result["rollouts"] else "")]
+    for stage, backend in result.get("imported", {}).items():
+        lines.append(f"imported  {stage}: {backend}")
+    for note in result.get("notes", ()):
+        lines.append(f"note      {note}")
     for e in result["errors"]:
         lines.append(f"error     {e}")
     return "\n".join(lines)

@@ -26,8 +26,16 @@ from pipeline.core.config import FALLBACKS, SCOPE_MODES, TASKS
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", default="stack", help=f"one of: {', '.join(TASKS)} (default stack)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", default=None, help=f"one of: {', '.join(TASKS)} (default stack)")
+    p.add_argument("--seed", type=int, default=None, help="the scene's seed (default 0)")
+    p.add_argument("--session", type=Path, default=None, metavar="DIR",
+                   help="continue this stored session (imported or embedded) from its first stale or pending "
+                        "stage instead of making a new one")
+    p.add_argument("--grasp-keypoint", type=int, default=None, metavar="I",
+                   help="with --session: the keypoint the gripper grasps (a new program version)")
+    p.add_argument("--robot-sim", action="store_true",
+                   help="with --session on an imported scene: execute also streams the plan to a simulated "
+                        "Nova 2 controller (else the execute stage is plan + pre-flight only)")
     p.add_argument("--store", type=Path, default=None, help="session store (default ./sessions or $EMBOALIGN_SESSIONS)")
     p.add_argument("--n", type=int, default=None, help="number of rollouts N (default 16)")
     p.add_argument("--frames", type=int, default=None, help="frames per rollout T (default 48)")
@@ -60,6 +68,15 @@ def add_backend_options(p: argparse.ArgumentParser, depth_flag: str = "--depth")
     g.add_argument("--device", default=None, help="torch device of the real backends (default cpu)")
 
 
+def _add_setup_options(p: argparse.ArgumentParser) -> None:
+    """The Scene setup tab's options of `demo`, `open` and `app` (docs/import.md, "Scene setup")."""
+    p.add_argument("--data-root", action="append", default=[], metavar="DIR",
+                   help="a folder the page may load videos, depth and ReKep folders from, besides the session "
+                        "store (repeatable)")
+    p.add_argument("--sam-checkpoint", default=None, metavar="CKPT",
+                   help="SAM / SAM2 weights for the masks (else $EMBOALIGN_SAM_CHECKPOINT, else OpenCV GrabCut)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Every command, subcommand and flag of `emboalign-viz`."""
     parser = argparse.ArgumentParser(
@@ -80,16 +97,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--store", type=Path, default=None)
     p.add_argument("--example", default=None, metavar="MODE",
                    help="start one of the failure-mode examples instead (e.g. retargeting-failure; docs/tasks.md)")
+    _add_setup_options(p)
     p = sub.add_parser("open", help="serve a stored session in the browser")
     p.add_argument("session_dir", type=Path)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--rollout", type=int, default=None, help="select this rollout on load")
     p.add_argument("--frame", type=int, default=None, help="show this frame on load")
+    _add_setup_options(p)
     p = sub.add_parser("app", help="the browser app with a session picker")
     p.add_argument("--store", type=Path, default=None)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
+    _add_setup_options(p)
 
     p = sub.add_parser("bench", help="benchmarks")
     bsub = p.add_subparsers(dest="bench", required=True)
@@ -192,11 +212,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--instruction", required=True, help="the language instruction")
     p.add_argument("--rollouts", type=Path, default=None, help="folder of rollout videos (mp4/avi/webm/mov)")
     p.add_argument("--rollout-depth", type=Path, default=None,
-                   help="folder of per-rollout depth (a folder of per-frame .npy/.png or one (T,H,W) .npy each)")
+                   help="folder of per-rollout depth (a folder of per-frame .npy/.npz/.png or one (T,H,W) "
+                        ".npy/.npz each)")
     p.add_argument("--frames", type=int, default=None, help="frames per rollout T after resampling (default 48)")
     p.add_argument("--masks", type=Path, nargs="+", action="extend", default=[],
                    help="instance masks: label PNGs (integer ids) or one binary PNG per object (name = stem)")
     p.add_argument("--constraints", type=Path, default=None, help="a constraint program (.py) or ReKep folder")
+    p.add_argument("--vlm-answer", type=Path, default=None, metavar="FILE",
+                   help="a VLM's full reply (text, code fenced or not): the constraints stage (import:vlm-answer)")
+    p.add_argument("--scores", type=Path, default=None, metavar="FILE",
+                   help="s_vis per rollout video (JSON list or {stem: score}, .npy, CSV): plausibility (import:scores)")
+    p.add_argument("--tracks2d", type=Path, default=None, metavar="FILE",
+                   help="2D tracks (N,T,K,2) + visibility (N,T,K) .npz, or a folder of per-rollout "
+                        "files: tracking (import:tracks2d)")
+    p.add_argument("--tracks3d", type=Path, default=None, metavar="FILE",
+                   help="world-frame 3D keypoint tracks (N,T,K,3) [+ valid] .npz/.npy: depth and lifting "
+                        "(import:tracks3d; wins over --rollout-depth)")
     p.add_argument("--sam", type=Path, default=None, metavar="PROMPTS.json",
                    help='masks from SAM / SAM2 prompted by [{"name", "box" | "points"}] (instead of --masks)')
     p.add_argument("--sam-checkpoint", default=None, help="SAM / SAM2 weights: local folder or HF cache id")

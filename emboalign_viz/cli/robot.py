@@ -18,6 +18,7 @@ from typing import Any, Callable
 from emboalign_viz.app.restore import session_calibrated, trial_from_session
 from emboalign_viz.cli.common import UsageError, print_json
 from emboalign_viz.store import Session
+from pipeline.execute.base import verdict_word
 from pipeline.execute.controller import execution_from_dispatch
 
 # Modules, not names: tests replace `dispatch.DispatchConfig` and `simulator.robot_sim_main`.
@@ -125,6 +126,6 @@ def dispatch_session(path: Path, host: str, *, arm: bool = False, dashboard_port
         opt = session.latest_record("optimize", "done")
         result["verdict_index"] = session.add_verdict(verdict, author=f"dobot:{host}",
                                                       trajectory_version=None if opt is None else opt.version)
-    out(f"verdict: {'SUCCESS' if verdict.success else 'FAILURE'} ({verdict.source}): {verdict.reason}"
+    out(f"verdict: {verdict_word(verdict)} ({verdict.source}): {verdict.reason}"
         if result["verdict"]["judged"] else f"verdict: {verdict.reason}")
     return result

@@ -14,6 +14,7 @@ from typing import Any
 from emboalign_viz.store.schema import SessionError
 from emboalign_viz.store.session import Session
 from pipeline.core.types import STAGES
+from pipeline.execute.base import is_judged
 
 # What review reads, in stage order.
 READ = ("observation", "keypoints", "constraints", "plausibility", "tracking", "depth", "selection", "grasp",
@@ -103,8 +104,9 @@ def load_stored(spec: str | Path, store=None, *, stages: tuple[str, ...] = READ)
 
 
 def verdict_of(stored: StoredTrial) -> Any:
-    """The trial's verdict: the session's newest, else the execute stage's (None when it never ran)."""
+    """The trial's verdict: the session's newest, else the execute stage's when it judged the task (None
+    when it never ran, or only planned: a plan-only or unjudged execution says nothing of the task)."""
     if stored.verdict is not None:
         return stored.verdict
     ex = stored.get("execute")
-    return None if ex is None else ex.verdict
+    return None if ex is None or not is_judged(ex.verdict) else ex.verdict

@@ -2,8 +2,12 @@
 
 The folder holds one entry per rollout, in the videos' natural sort order or matched by name:
 
-- a sub-folder of per-frame files (``.npy`` float arrays, or 16-bit ``.png`` in millimetres), or
-- one ``(T, H, W)`` ``.npy`` file.
+- a sub-folder of per-frame files (``.npy`` / ``.npz`` float arrays, or 16-bit ``.png`` in millimetres), or
+- one ``(T, H, W)`` ``.npy`` or ``.npz`` file.
+
+An ``.npz`` is read at its key ``depth`` (`NPZ_KEY`), or at its only array when it holds one; anything
+else is refused naming the keys it has. `FileDepth.probe` opens an entry and checks its shape without
+resampling (what the import validates with before a session is written).
 
 Each entry is resampled exactly like the videos (`pipeline.rollouts.folder.resample_plan`: time indices
 over its own frame count, centre crop to the rollout's aspect, resize to the rollout's size, here with
@@ -26,7 +30,24 @@ from pipeline.core.types import Rollout
 from pipeline.observation.files import SceneImportError
 from pipeline.rollouts.frames import crop_resize, natural_key, resample_plan
 
-FRAME_EXTENSIONS = (".npy", ".png")
+FRAME_EXTENSIONS = (".npy", ".npz", ".png")
+STACK_EXTENSIONS = (".npy", ".npz")
+NPZ_KEY = "depth"
+
+
+def read_npz(path: Path) -> np.ndarray:
+    """The depth array of an .npz: its `NPZ_KEY` array, or its only one."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            keys = list(z.files)
+            if NPZ_KEY in keys:
+                return np.asarray(z[NPZ_KEY])
+            if len(keys) == 1:
+                return np.asarray(z[keys[0]])
+    except (ValueError, OSError, EOFError) as e:
+        raise SceneImportError(path, "depth", f"not a readable .npz ({e})") from None
+    raise SceneImportError(path, "depth", f"no array named {NPZ_KEY!r} and {len(keys)} arrays "
+                           f"({', '.join(keys) or 'none'}); expected {NPZ_KEY!r} or a single array")
 
 
 class FileDepth:
@@ -56,10 +77,10 @@ class FileDepth:
         if not self.folder.is_dir():
             raise SceneImportError(self.folder, "rollout depth", "no such folder")
         out = [p for p in self.folder.iterdir()
-               if (p.is_dir() and not p.name.startswith(".")) or (p.is_file() and p.suffix.lower() == ".npy")]
+               if (p.is_dir() and not p.name.startswith(".")) or (p.is_file() and p.suffix.lower() in STACK_EXTENSIONS)]
         if not out:
             raise SceneImportError(self.folder, "rollout depth", "no entry: expected one sub-folder of per-frame "
-                                   ".npy/.png files or one (T, H, W) .npy per rollout")
+                                   ".npy/.npz/.png files or one (T, H, W) .npy/.npz per rollout")
         return sorted(out, key=natural_key)
 
     def entry(self, index: int) -> Path:
@@ -72,7 +93,8 @@ class FileDepth:
             for p in entries:
                 if p.stem == stem or p.name == stem:
                     return p
-            raise SceneImportError(self.folder, "rollout depth", f"no entry named {stem!r} (a folder or {stem}.npy) "
+            raise SceneImportError(self.folder, "rollout depth", f"no entry named {stem!r} (a folder, {stem}.npy or "
+                                   f"{stem}.npz) "
                                    f"for rollout {index}")
         if not 0 <= index < len(entries):
             raise SceneImportError(self.folder, "rollout depth", f"rollout {index}: only {len(entries)} entries")
@@ -82,15 +104,21 @@ class FileDepth:
         files = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in FRAME_EXTENSIONS),
                        key=natural_key)
         if not files:
-            raise SceneImportError(folder, "rollout depth", "no per-frame .npy or .png file")
+            raise SceneImportError(folder, "rollout depth", "no per-frame .npy, .npz or .png file")
         return files
 
     def _read_frame(self, path: Path) -> np.ndarray:
-        if path.suffix.lower() == ".npy":
-            try:
-                a = np.squeeze(np.load(path, allow_pickle=False))
-            except (ValueError, OSError) as e:
-                raise SceneImportError(path, "depth", f"not a readable .npy ({e})") from None
+        ext = path.suffix.lower()
+        if ext in STACK_EXTENSIONS:
+            if ext == ".npz":
+                a = np.squeeze(read_npz(path))
+            else:
+                try:
+                    a = np.squeeze(np.load(path, allow_pickle=False))
+                except (ValueError, OSError) as e:
+                    raise SceneImportError(path, "depth", f"not a readable .npy ({e})") from None
+            if not np.issubdtype(a.dtype, np.number):
+                raise SceneImportError(path, "depth", f"not numbers ({a.dtype})")
             if a.ndim != 2:
                 raise SceneImportError(path, "depth", f"expected an (H, W) array, got {a.shape}")
             return a.astype(np.float32)
@@ -98,6 +126,32 @@ class FileDepth:
         if a is None or a.dtype != np.uint16 or a.ndim != 2:
             raise SceneImportError(path, "depth", "expected a single-channel 16-bit PNG")
         return a.astype(np.float32) * self.png_scale
+
+    def _stack(self, src: Path) -> np.ndarray:
+        """A per-rollout (T, H, W) .npy (memory-mapped) or .npz."""
+        if src.suffix.lower() == ".npz":
+            stack = read_npz(src)
+        else:
+            try:
+                stack = np.load(src, mmap_mode="r", allow_pickle=False)
+            except (ValueError, OSError) as e:
+                raise SceneImportError(src, "depth", f"not a readable .npy ({e})") from None
+        if stack.ndim != 3 or not np.issubdtype(stack.dtype, np.number):
+            raise SceneImportError(src, "depth", f"expected a (T, H, W) array of numbers, got {stack.shape} "
+                                   f"{stack.dtype}")
+        if stack.shape[0] < 1:
+            raise SceneImportError(src, "depth", "holds no frame")
+        return stack
+
+    def probe(self, index: int) -> dict[str, Any]:
+        """Rollout `index`'s entry opened and checked (frame count and size), nothing resampled."""
+        src = self.entry(index)
+        if src.is_dir():
+            files = self._frame_files(src)
+            first = self._read_frame(files[0])
+            return {"entry": src.name, "frames": len(files), "size": [int(first.shape[1]), int(first.shape[0])]}
+        stack = self._stack(src)
+        return {"entry": src.name, "frames": int(stack.shape[0]), "size": [int(stack.shape[2]), int(stack.shape[1])]}
 
     def estimate(self, rollout: Rollout, ctx: StageContext) -> np.ndarray:
         """(T, H, W) float32 depth of `rollout`, resampled onto its frames; 0 where unknown."""
@@ -118,12 +172,7 @@ class FileDepth:
                 ctx.progress((j + 1) / T, f"depth frame {j + 1}/{T}")
             depth = np.stack(out)
         else:
-            try:
-                stack = np.load(src, mmap_mode="r", allow_pickle=False)
-            except (ValueError, OSError) as e:
-                raise SceneImportError(src, "depth", f"not a readable .npy ({e})") from None
-            if stack.ndim != 3:
-                raise SceneImportError(src, "depth", f"expected a (T, H, W) array, got {stack.shape}")
+            stack = self._stack(src)
             plan = resample_plan(stack.shape[0], (stack.shape[2], stack.shape[1]), T, (W, H))
             depth = np.stack([crop_resize(np.asarray(stack[i], dtype=np.float32), plan, nearest=True)
                               for i in plan["indices"]])

@@ -9,6 +9,7 @@ fingerprint hashes is the subclass's `_inputs()`.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import replace
 from typing import Any, Callable
@@ -17,9 +18,34 @@ from pipeline.core.context import Cancelled, StageContext
 from pipeline.core.types import STAGES
 from pipeline.graph.records import UPSTREAM, GraphInputs, StageRecord, stage_fingerprint, stage_params
 
+_log = logging.getLogger("emboalign.graph")
+
 
 class NoRolloutAccepted(Exception):
     """Downstream stages are skipped: selection accepted nothing and no fallback was asked for."""
+
+
+class NeedsInput(Exception):
+    """The stage lacks an input it cannot make itself; the message says what is missing and what to do."""
+
+
+def error_sentence(stage: str, e: BaseException, what: str | None = None) -> str:
+    """A stage failure as the user reads it: the message as a sentence, without the exception's class name.
+
+    Errors the stages raise on purpose (ValueError, RuntimeError, OSError and their kind) carry their own
+    message. Anything else is a defect of the tool; it is said so, with the message, and the traceback
+    goes to the log. `what` names the failing step in that case (default "The <stage> stage").
+    """
+    msg = str(e).strip()
+    if isinstance(e, KeyError):
+        msg = ""  # a KeyError's message is only the key's repr
+    if not isinstance(e, (ValueError, RuntimeError, OSError, ArithmeticError)) or not msg:
+        _log.error("stage %s failed", stage, exc_info=e)
+        detail = f" ({msg})" if msg else ""
+        return (f"{what or f'The {stage} stage'} stopped on an internal error of the tool{detail}. The traceback "
+                f"is in the log; please report it with the session.")
+    msg = msg[0].upper() + msg[1:]
+    return msg if msg.endswith((".", "!", "?", ")")) else msg + "."
 
 
 class StageGraph:
@@ -41,6 +67,10 @@ class StageGraph:
         """Everything the stages' parameters are read from (the subclass knows)."""
         raise NotImplementedError
 
+    def missing_input(self, stage: str) -> str | None:
+        """What `stage` lacks to run, as a sentence (None: nothing); the subclass knows."""
+        return None
+
     def state(self, stage: str) -> str:
         """The stage's state now: a stage whose inputs changed since it ran is 'stale'."""
         rec = self.records.get(stage)
@@ -54,7 +84,7 @@ class StageGraph:
         """The first stage that is not up to date, or None when every stage is."""
         for s in STAGES:
             if self.state(s) not in ("done", "reused", "skipped"):
-                return s
+                return s  # not run, stale, failed, cancelled or needing input: that one is next
             if self.state(s) == "skipped" and self.records[s].fingerprint != self.fingerprint(s):
                 return s
         return None
@@ -71,7 +101,7 @@ class StageGraph:
         for i, s in enumerate(STAGES):
             rec = self.run_stage(s, ctx.sub(i / len(STAGES), (i + 1) / len(STAGES)))
             out.append(rec)
-            if rec.state in ("failed", "cancelled") or s == until:
+            if rec.state in ("failed", "cancelled", "needs-input") or s == until:
                 break
         return out
 
@@ -124,12 +154,15 @@ class StageGraph:
             return rec
         for up in UPSTREAM[stage]:
             st = self.state(up)
-            if st in ("skipped", "failed", "cancelled"):
-                return self._record(stage, "skipped", "", 0.0, note=f"upstream {up} {st}")
+            if st in ("skipped", "failed", "cancelled", "needs-input"):
+                return self._record(stage, "skipped", "", 0.0, note=f"upstream {up} {_state_words(st)}")
             if st not in ("done", "reused"):
                 sub = self.run_stage(up, ctx)
                 if sub.state not in ("done", "reused"):
-                    return self._record(stage, "skipped", "", 0.0, note=f"upstream {up} {sub.state}")
+                    return self._record(stage, "skipped", "", 0.0, note=f"upstream {up} {_state_words(sub.state)}")
+        missing = self.missing_input(stage)
+        if missing:
+            return self._record(stage, "needs-input", "", 0.0, note=missing)
         started = time.time()
         t0 = time.perf_counter()
         try:
@@ -138,9 +171,11 @@ class StageGraph:
             return self._record(stage, "cancelled", "", time.perf_counter() - t0, error=str(e), started=started)
         except NoRolloutAccepted as e:
             return self._record(stage, "skipped", "", time.perf_counter() - t0, note=str(e), started=started)
+        except NeedsInput as e:
+            return self._record(stage, "needs-input", "", time.perf_counter() - t0, note=str(e), started=started)
         except Exception as e:  # a stage failure is data for the user, not a crash
             return self._record(stage, "failed", "", time.perf_counter() - t0,
-                                error=f"{type(e).__name__}: {e}", started=started)
+                                error=error_sentence(stage, e), started=started)
         self.outputs[stage] = output
         ctx.progress(1.0, f"{stage}: done")
         return self._record(stage, "done", backend, time.perf_counter() - t0, note=note, started=started)
@@ -165,3 +200,7 @@ class StageGraph:
         if self.on_record:
             self.on_record(rec, self.outputs.get(stage) if state == "done" else None)
         return rec
+
+
+def _state_words(state: str) -> str:
+    return "needs input" if state == "needs-input" else state

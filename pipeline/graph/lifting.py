@@ -3,7 +3,8 @@
 Eq. 5's point is to lift as few rollouts as needed, so the tracking and depth stages start with the
 most plausible rollout (every rollout with `lift_all`) and selection lifts more as it goes. The
 trial's "tracking" (`Tracks`) and "depth" (`Lifted`) outputs grow by one rollout each time; these
-functions read and extend them in the trial's `outputs`.
+functions read and extend them in the trial's `outputs`. Imported 3D tracks
+(`pipeline.depth.imported.ImportedTracks3D`) are served as they are instead of being lifted.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 from pipeline.core.context import StageContext
 from pipeline.core.types import Lifted, Track2D, Track3D, Tracks
 from pipeline.depth import VideoDepth, lift_rollout
+from pipeline.depth.imported import ImportedTracks3D
 from pipeline.graph.records import StageRecord
 from pipeline.tracking import Tracker, track_rollout
 
@@ -45,8 +47,11 @@ def ensure_lifted(outputs: dict[str, Any], tracker: Tracker, depth: VideoDepth, 
     if got is not None:
         return got
     tr2 = ensure_tracked(outputs, tracker, i, ctx.sub(0, 0.5))
-    tr3 = lift_rollout(depth, outputs["rollouts"].rollouts[i], tr2, outputs["observation"], outputs["keypoints"],
-                       ctx.sub(0.5, 0.8))
+    if isinstance(depth, ImportedTracks3D):  # 3D tracks a pipeline lifted elsewhere: no depth to fit
+        tr3 = depth.track3d(i, outputs["observation"])
+    else:
+        tr3 = lift_rollout(depth, outputs["rollouts"].rollouts[i], tr2, outputs["observation"],
+                           outputs["keypoints"], ctx.sub(0.5, 0.8))
     outputs["depth"] = Lifted(tracks=lifted.tracks + (tr3,))
     ctx.progress(1.0, f"lifted rollout {i}")
     return tr3

@@ -32,7 +32,7 @@ UPSTREAM: dict[str, tuple[str, ...]] = {
 }
 
 # The states a stage can be in, as shown by the CLI and the UI.
-STATES = ("not-run", "running", "done", "reused", "stale", "failed", "skipped", "cancelled")
+STATES = ("not-run", "running", "done", "reused", "stale", "failed", "skipped", "cancelled", "needs-input")
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,8 @@ class GraphInputs:
     edited_source: str | None  # the program source the user wrote or imported; None: the VLM's
     imported: bool  # the observation was imported (not the embedded tabletop's)
     has_world: bool  # an embedded tabletop world exists (it executes the trajectory)
+    observation_version: int = 1  # > 1: an imported scene's observation was edited (masks set in the app)
+    executor: str = ""  # the execute stage's executor when it is not the tabletop's ("plan-only", ...)
 
 
 def fingerprint_of(payload: Any) -> str:
@@ -84,7 +86,10 @@ def stage_params(stage: str, inputs: GraphInputs) -> dict[str, Any]:
     c = inputs.config
     b = dict(inputs.backends)
     if stage == "observation":
-        return {"task": c.task, "seed": c.seed, "width": c.width, "height": c.height, "imported": inputs.imported}
+        d = {"task": c.task, "seed": c.seed, "width": c.width, "height": c.height, "imported": inputs.imported}
+        if inputs.observation_version > 1:  # only then, so that sessions stored before keep their fingerprints
+            d["edit_version"] = inputs.observation_version
+        return d
     if stage == "keypoints":
         v = inputs.keypoints_version
         return {"edit_version": v if v is not None and v > 1 else 1}
@@ -114,5 +119,5 @@ def stage_params(stage: str, inputs: GraphInputs) -> dict[str, Any]:
         # that they were static; a session optimized that way shows this stage as stale)
         return {"optimize": c.optimize.__dict__, "scope_mode": c.scope_mode, "scene": "rollout"}
     if stage == "execute":
-        return {"executor": TabletopExecutor.name if inputs.has_world else "none"}
+        return {"executor": TabletopExecutor.name if inputs.has_world else (inputs.executor or "none")}
     raise KeyError(stage)

@@ -47,8 +47,9 @@ from pipeline.core.types import (
 )
 from pipeline.execute import TabletopExecutor
 from pipeline.graph.backends import Backends, embedded_backends
-from pipeline.graph.engine import NoRolloutAccepted, StageGraph
+from pipeline.graph.engine import NeedsInput, NoRolloutAccepted, StageGraph
 from pipeline.graph.lifting import ensure_lifted, ensure_tracked, note_on_demand, rank_order
+from pipeline.graph.needs import missing_input
 from pipeline.graph.records import GraphInputs, StageRecord, fingerprint_of
 from pipeline.grasp import grasp_program_object
 from pipeline.keypoints import KeypointConfig, propose_keypoints
@@ -98,6 +99,13 @@ class Trial(StageGraph):
         self._cost_cache: dict[tuple[str, int], Any] = {}
         self._keypoint_versions: list[Keypoints] = []  # every edited version, oldest first
         self._depth_cache: dict[int, np.ndarray] = {}
+        self._observation_edit = 1  # > 1 once an imported observation was edited (`set_observation`)
+        # An imported scene without a camera-to-base calibration (world = camera frame): the tool sets it
+        # from the session's manifest; execute then says the calibration is missing.
+        self.camera_framed = False
+        # Imported scenes: None plans only; True (or the DispatchConfig to stream under) also streams the plan
+        # to a simulated controller (`pipeline.execute.plan_only`); the tool sets it.
+        self.robot_sim: Any = None
 
     # ------------------------------------------------------------------ public API
 
@@ -167,12 +175,39 @@ class Trial(StageGraph):
         self._record("keypoints", "done", "user", 0.0, note=f"version {version} ({note})")
         return kp
 
+    def set_observation(self, observation: Observation, *, note: str = "edited") -> Observation:
+        """An imported scene's observation edited (masks drawn, renamed or deleted): a new version.
+
+        Everything downstream goes stale. The embedded tabletop's observation is rendered from its world
+        and cannot be edited.
+        """
+        if self._imported_observation is None:
+            raise ValueError("the embedded tabletop's observation is rendered from its world; only an imported "
+                             "scene's observation can be edited")
+        if not isinstance(observation, Observation):
+            raise TypeError(f"set_observation: expected an Observation, got {type(observation).__name__}")
+        self._imported_observation = observation
+        self._observation_edit += 1
+        self.outputs["observation"] = observation
+        self._record("observation", "done", observation.backend, 0.0, note=f"edit {self._observation_edit} ({note})")
+        return observation
+
+    def propose_keypoints(self, ctx: StageContext | None = None) -> Keypoints:
+        """A fresh keypoint proposal from the current observation's masks, stored as a new version
+        (it replaces an edited set; use it after the masks changed)."""
+        kp = propose_keypoints(self.outputs["observation"], KeypointConfig(), ctx or StageContext())
+        return self.set_keypoints(kp, note=f"proposed from the masks, {kp.count} keypoints")
+
     def restore(self, stage: str, output: Any, *, backend: str, version: int, duration_s: float = 0.0,
-                note: str = "", programs: list[ConstraintProgram] | None = None) -> StageRecord:
+                note: str = "", programs: list[ConstraintProgram] | None = None,
+                params: dict[str, Any] | None = None) -> StageRecord:
         """Put back a stored stage output (reopening a session) so that it counts as done, not stale."""
         if stage not in STAGES:
             raise ValueError(f"unknown stage {stage!r}; expected one of {', '.join(STAGES)}")
         self.outputs[stage] = output
+        if stage == "observation" and self._imported_observation is not None:
+            self._imported_observation = output
+            self._observation_edit = int((params or {}).get("edit_version", 1))
         if stage == "constraints":
             self.programs = list(programs or [output])
             if getattr(output, "origin", "vlm") != "vlm":
@@ -184,6 +219,11 @@ class Trial(StageGraph):
         return rec
 
     @property
+    def imported(self) -> bool:
+        """Whether the scene was imported (a real capture), not the embedded tabletop's."""
+        return self._imported_observation is not None
+
+    @property
     def vlm_metadata(self) -> dict[str, Any]:
         """How the newest VLM-written program came about (prompt, raw answer, model, parse errors, ...)."""
         return dict(self._vlm_meta)
@@ -193,6 +233,18 @@ class Trial(StageGraph):
         """The current constraint program (None before the constraints stage)."""
         return self.outputs.get("constraints")
 
+    def missing_input(self, stage: str) -> str | None:
+        """What `stage` lacks, as a sentence (`pipeline.graph.needs`); only an imported scene can lack input."""
+        if self._imported_observation is None:
+            return None
+        return missing_input(self, stage)
+
+    def _executor_name(self) -> str:
+        """Who runs the execute stage: the tabletop, else a simulated controller or the plan alone."""
+        if self.world is not None:
+            return TabletopExecutor.name
+        return "simulated-controller" if self.robot_sim not in (None, False) else "plan-only"
+
     def _inputs(self) -> GraphInputs:
         kp, prog = self.outputs.get("keypoints"), self.outputs.get("constraints")
         return GraphInputs(
@@ -200,6 +252,7 @@ class Trial(StageGraph):
             keypoints_version=None if kp is None else kp.version,
             program_version=None if prog is None else prog.version, edited_source=self._edited_source,
             imported=self._imported_observation is not None, has_world=self.world is not None,
+            observation_version=self._observation_edit, executor=self._executor_name(),
         )
 
     # ------------------------------------------------------------------ the stages: (output, backend, note)
@@ -219,6 +272,9 @@ class Trial(StageGraph):
         if kp is not None and kp.version > 1:  # an edit stands until the user asks for a fresh proposal
             return kp, "user", f"version {kp.version} (edited), {kp.count} keypoints"
         kp = propose_keypoints(self.outputs["observation"], KeypointConfig(), ctx)
+        if kp.count == 0:
+            raise NeedsInput("The masks gave no keypoints (no mask has enough valid depth). Redraw the masks in "
+                             "Scene setup, or place keypoints by clicking in the Keypoints tab.")
         return kp, kp.backend, f"{kp.count} keypoints, {len(kp.crowded)} crowded label pairs"
 
     def _stage_constraints(self, ctx):
@@ -409,6 +465,11 @@ class Trial(StageGraph):
 
     def _stage_execute(self, ctx):
         traj = self.outputs["optimize"].trajectory
+        if self.world is None:  # an imported scene: plan and pre-flight on the Nova 2 (and run it on a simulator)
+            from pipeline.execute.plan_only import execute_imported  # heavy: loads pinocchio for the arm model
+
+            ex = execute_imported(self, traj, ctx)
+            return ex, ex.verdict.source, ex.verdict.reason
         ex = self.execute_trajectory(traj)
         return ex, ex.verdict.source, ex.verdict.reason
 

@@ -105,3 +105,15 @@ def open_page(ctx, url: str):
     page.goto(url)
     page.get_by_role("button", name="Next step").first.wait_for(timeout=20_000)
     return page
+
+
+def type_into(page, label: str, text: str) -> None:
+    """Fill the visible input or textarea of the GUI element labelled `label`, then leave it (viser sends on blur).
+
+    viser's <label for=...> does not point at its input's id, so the input beside the label is found.
+    """
+    box = page.locator(f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class, 'mantine-Flex-root')]"
+                       "[1]//*[self::input or self::textarea]").filter(visible=True).first
+    box.wait_for(timeout=5_000)
+    box.fill(text)
+    box.evaluate("e => e.blur()")

@@ -112,7 +112,8 @@ def test_failed_stage_shows_its_error(make_app):
     click(view.stages.all_button)
     assert app.state.wait_idle(30)
     assert "✗ failed" in view.stages.table.content
-    assert "RuntimeError: synthetic failure in grasp" in view.stages.table.content
+    assert "Synthetic failure in grasp." in view.stages.table.content
+    assert "RuntimeError" not in view.stages.table.content  # errors read as sentences
 
 
 def test_rollouts_gallery_decisions_and_evidence(make_app):
@@ -245,7 +246,7 @@ def test_trial_from_session_shows_a_failed_stage(make_app):
     reopened = trial_from_session(app.state.session)
     assert reopened.state("plausibility") == "done"
     assert reopened.state("tracking") == "failed"
-    assert "synthetic failure" in reopened.records["tracking"].error
+    assert "Synthetic failure in tracking." == reopened.records["tracking"].error
     assert reopened.state("depth") == "not-run"
     reopened.close()
 

@@ -7,7 +7,7 @@ import time
 import pytest
 
 from emboalign_viz.store.annotations import AnnotationStore
-from tests.app.synthetic_trial import open_page, wait_for
+from tests.app.synthetic_trial import open_page, type_into, wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -15,15 +15,6 @@ pytestmark = pytest.mark.browser
 def _open_tab(page, name: str) -> None:
     page.get_by_role("tab", name=name).first.click()
     time.sleep(0.3)
-
-
-def _type(page, label: str, text: str) -> None:
-    # viser's <label for=...> does not point at its input's id, so find the input beside the label.
-    box = page.locator(f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class, 'mantine-Flex-root')]"
-                       "[1]//*[self::input or self::textarea]").filter(visible=True).first
-    box.wait_for(timeout=5_000)
-    box.fill(text)
-    box.evaluate("e => e.blur()")
 
 
 def test_label_survives_a_reload_and_two_pages_share_it(make_app, browser_context_factory, artifacts, tmp_path):
@@ -38,8 +29,8 @@ def test_label_survives_a_reload_and_two_pages_share_it(make_app, browser_contex
     v1.select_rollout(0)
     v1.time.set_frame(2)
     _open_tab(p1, "Annotate")
-    _type(p1, "Author", "alice")
-    _type(p1, "Note", "the lid sinks into the table")
+    type_into(p1, "Author", "alice")
+    type_into(p1, "Note", "the lid sinks into the table")
     assert wait_for(lambda: v1.annotate.author.value == "alice" and v1.annotate.note.value.startswith("the lid"), 5)
     p1.get_by_role("button", name="Save label").first.click()
     store = AnnotationStore(tmp_path / "store")
@@ -66,7 +57,7 @@ def test_label_survives_a_reload_and_two_pages_share_it(make_app, browser_contex
     v2.select_rollout(0)
     _open_tab(p2, "Annotate")
     p2.get_by_text("the lid sinks into the table").first.wait_for(timeout=5_000)
-    _type(p2, "Author", "bob")
+    type_into(p2, "Author", "bob")
     assert wait_for(lambda: v2.annotate.author.value == "bob", 5)
     p2.get_by_role("button", name="Save label").first.click()
     assert wait_for(lambda: "bob" in store.current(sid), 10)
@@ -108,8 +99,8 @@ def test_bookmark_a_moment_and_go_back_to_it(make_app, browser_context_factory, 
     view.time.set_frame(4)
     _open_tab(page, "Annotate")
     page.get_by_text("This moment: rollout 1, frame 4").first.wait_for(timeout=5_000)
-    _type(page, "Author", "alice")
-    _type(page, "Bookmark note", "the block starts to melt")
+    type_into(page, "Author", "alice")
+    type_into(page, "Bookmark note", "the block starts to melt")
     assert wait_for(lambda: view.annotate.bookmarks.note.value == "the block starts to melt", 5)
     page.get_by_role("button", name="Bookmark this moment").first.click()
     store = AnnotationStore(tmp_path / "store")

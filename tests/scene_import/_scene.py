@@ -93,3 +93,58 @@ def write_program(scene: SceneFiles, keypoints) -> Path:
     p = scene.root / "program.py"
     p.write_text(source + f"\n\ngrasp_keypoint = {meta['grasp_keypoint']}\n")
     return p
+
+
+def truth_tracks(scene: SceneFiles, keypoints) -> tuple[np.ndarray, np.ndarray]:
+    """The written rollouts' true keypoint tracks (test-only truth): xyz (N, T_src, K, 3) and the visibility
+    of each keypoint's object (N, T_src, K). Needs `write_rollouts` first."""
+    from pipeline.sim._truth import keypoint_tracks  # truth: tests may read it, the pipeline never does
+
+    private = scene.extra["private"]
+    world = scene.world
+    xyz, vis = [], []
+    for i in range(len(private.rollouts)):
+        xyz.append(keypoint_tracks(world, private, i, keypoints))
+        seen = np.ones(xyz[-1].shape[:2], dtype=bool)
+        for k, name in enumerate(keypoints.object_names):
+            if name in world.object_names:
+                seen[:, k] = private.rollouts[i].visible[world.index(name)]
+        vis.append(seen)
+    return np.stack(xyz), np.stack(vis)
+
+
+def write_tracks2d(scene: SceneFiles, keypoints, path: Path, size=(400, 300)) -> Path:
+    """CoTracker-style 2D tracks of the written rollouts in the source videos' pixels (`size` (W, H), same
+    aspect as the observation): tracks (N, T_src, K, 2), visibility (N, T_src, K)."""
+    from pipeline.depth.lifting import project  # appended helpers import what they use here
+
+    xyz, vis = truth_tracks(scene, keypoints)
+    N, T, K, _ = xyz.shape
+    uv, z = project(xyz.reshape(-1, 3), scene.obs.camera)
+    uv = uv.reshape(N, T, K, 2)
+    s = size[0] / scene.obs.rgb.shape[1]
+    uv_src = (uv + 0.5) * s - 0.5
+    np.savez(path, tracks=uv_src.astype(np.float32), visibility=vis & (z.reshape(N, T, K) > 0))
+    return path
+
+
+def write_tracks3d(scene: SceneFiles, keypoints, path: Path, t: int | None = None) -> Path:
+    """World-frame 3D tracks of the written rollouts: xyz (N, T, K, 3) and valid (N, T, K); with `t`, resampled
+    to t frames at the videos' source indices."""
+    from pipeline.rollouts.frames import resample_plan  # appended helpers import what they use here
+
+    xyz, vis = truth_tracks(scene, keypoints)
+    if t is not None:
+        idx = resample_plan(xyz.shape[1], (4, 3), t, (4, 3))["indices"]
+        xyz, vis = xyz[:, idx], vis[:, idx]
+    np.savez(path, xyz=xyz, valid=vis)
+    return path
+
+
+def write_vlm_answer(scene: SceneFiles, keypoints, path: Path) -> Path:
+    """The embedded VLM's program as a chat model would answer: prose around a ```python block."""
+    source, meta = recorded_program(scene.world, keypoints)
+    path.write_text("Here are the constraints for the task.\n\n```python\n" + source
+                    + f"\ngrasp_keypoint = {meta['grasp_keypoint']}\n```\n\nThe gripper grasps keypoint "
+                    f"{meta['grasp_keypoint']}.\n")
+    return path

@@ -148,7 +148,10 @@ def test_without_rollout_depth_tracking_runs_and_depth_needs_a_backend(scene, ro
         tr = trial.outputs["tracking"].tracks[0]
         assert tr.uv.shape == (16, trial.outputs["keypoints"].count, 2)
         rec = trial.run_stage("depth")
-        assert rec.state == "failed" and "no simulator data" in rec.error
+        assert rec.state == "needs-input" and rec.error is None
+        assert "No depth for the rollout videos" in rec.note and "--rollout-depth DIR" in rec.note
+        assert trial.run_stage("selection").state == "skipped"
+        assert trial.records["selection"].note == "upstream depth needs input"
     finally:
         trial.close()
 
@@ -177,10 +180,16 @@ def test_an_imported_session_in_the_app_runs_all_and_every_panel_draws(scene, ro
         assert state.wait_idle(120)
         states = {s: state.trial.state(s) for s in ("selection", "grasp", "retarget", "optimize", "execute")}
         assert states["selection"] == "done", state.trial.records["selection"]
-        # Execute has no simulator on an imported scene: it fails saying to dispatch to a robot instead.
-        if states["execute"] == "failed":
-            assert "dispatch to a robot" in state.trial.records["execute"].error
+        # Execute on an imported scene: the plan and its pre-flight on the Nova 2 model, named as such.
+        assert states["execute"] == "done", state.trial.records["execute"]
+        verdict = state.trial.outputs["execute"].verdict
+        assert verdict.source == "plan-only" and verdict.details["judged"] is False
+        assert state.session.verdicts() == []
+        assert "plan-only" in view.stages.table.content
         view.update_all()
+        # The header names the imported scene, never the embedded task's defaults.
+        assert f"scene **{scene.root.name}** (imported)" in view.header.content
+        assert "task" not in view.header.content and "seed" not in view.header.content
         view.time.set_frame(5)
         view.robot.run_preflight()  # calibrated: extrinsics were given
         assert app.robot.prepared is not None and app.robot.prepared.preflight.by_name("calibration").ok

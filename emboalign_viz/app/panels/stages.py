@@ -19,6 +19,7 @@ STATE_LABELS: dict[str, str] = {
     "failed": "✗ failed",
     "skipped": "– skipped",
     "cancelled": "■ cancelled",
+    "needs-input": "✋ needs input",
 }
 
 
@@ -34,6 +35,8 @@ def row_markdown(row: StageRow) -> str:
     detail = row.error or (row.progress_text if row.state == "running" else row.note)
     if row.state == "failed" and row.error:
         detail = f"**{_md_escape(row.error)[:240]}**"
+    elif row.state == "needs-input":  # the whole sentence: it says what to do
+        detail = f"**{_md_escape(row.note or '')[:400]}**"
     else:
         detail = _md_escape(detail or "")
         if len(detail) > 70:

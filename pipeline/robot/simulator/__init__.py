@@ -16,6 +16,6 @@ PowerOn is immediate.
 """
 
 from pipeline.robot.simulator.controller import HOME_Q_RAD
-from pipeline.robot.simulator.server import SimController, robot_sim_main
+from pipeline.robot.simulator.server import SimController, robot_sim_main, start_on_free_loopback
 
-__all__ = ["HOME_Q_RAD", "SimController", "robot_sim_main"]
+__all__ = ["HOME_Q_RAD", "SimController", "robot_sim_main", "start_on_free_loopback"]

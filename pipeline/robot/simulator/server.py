@@ -238,6 +238,21 @@ class SimController:
                 next_t = time.monotonic()
 
 
+def start_on_free_loopback(first: int = 2, last: int = 249, **kwargs) -> SimController:
+    """A started SimController on the first free address 127.0.1.k (k = first..last) at the fixed ports.
+
+    127.0.0.x is left to tests. Raises OSError naming the last error when every address is taken.
+    """
+    error: OSError | None = None
+    for k in range(first, last + 1):
+        sim = SimController(host=f"127.0.1.{k}", **kwargs)
+        try:
+            return sim.start()
+        except OSError as e:
+            error = e
+    raise OSError(f"no free loopback address 127.0.1.{first}..{last} for a simulated controller ({error})")
+
+
 def robot_sim_main(host: str, dashboard_port: int, feedback_port: int) -> int:
     """Serve a simulated Nova 2 controller until Ctrl-C, printing each request and reply."""
 
