@@ -40,7 +40,6 @@ from pipeline.constraints.rekep import import_rekep
 from pipeline.core.context import StageContext
 from pipeline.core.types import Observation
 from pipeline.depth.files import FileDepth
-from pipeline.graph import UPSTREAM
 from pipeline.graph.backends import BackendChoice, apply_choice, build_backend
 from pipeline.observation.grabcut import GrabCutSegmenter
 from pipeline.observation.prompts import MaskPrompt, validate_prompt
@@ -325,7 +324,7 @@ class SceneSetup:
             return self._say(str(e))
 
         def job(trial) -> str:
-            self._forget_if_same_name(trial, "rollouts", "video", videos.name)
+            trial.new_source("rollouts")  # other files: a new version, and what follows goes stale
             trial.backends.video = videos
             if trial.config.n_rollouts != len(probes):
                 trial.set_config(n_rollouts=len(probes))
@@ -356,7 +355,7 @@ class SceneSetup:
             return self._say(str(e))
 
         def job(trial) -> str:
-            self._forget_if_same_name(trial, "depth", "depth", depth.name)
+            trial.new_source("depth")
             trial.backends.depth = depth
             if isinstance(trial.backends.video, FolderVideos) and self._has_rollouts_json():
                 self._save_rollouts(None, depth)
@@ -430,20 +429,6 @@ class SceneSetup:
             elif data.get("depth_folder"):
                 data["depth_folder"], data["depth_order"] = None, None
                 s.save_json(ROLLOUTS_JSON, data)
-
-    @staticmethod
-    def _forget_if_same_name(trial, stage: str, field_name: str, name: str) -> None:
-        """The fingerprints hash a backend's name, not its folder: when the new source has the old one's
-        name, the stage and everything after it are forgotten so that they run again."""
-        old = getattr(trial.backends, field_name, None)
-        if old is None or getattr(old, "name", None) != name:
-            return
-        todo = {stage}
-        for s in UPSTREAM:  # stage order: a stage's upstream comes before it
-            if any(u in todo for u in UPSTREAM[s]):
-                todo.add(s)
-        for s in todo:
-            trial.records.pop(s, None)
 
 
 def _depth_order(folder: Path, stems: list[str] | None) -> list[str] | None:

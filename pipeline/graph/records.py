@@ -64,6 +64,7 @@ class GraphInputs:
     has_world: bool  # an embedded tabletop world exists (it executes the trajectory)
     observation_version: int = 1  # > 1: an imported scene's observation was edited (masks set in the app)
     executor: str = ""  # the execute stage's executor when it is not the tabletop's ("plan-only", ...)
+    source_edits: tuple[tuple[str, int], ...] = ()  # (stage, n): its videos / depth files were replaced n-1 times
 
 
 def fingerprint_of(payload: Any) -> str:
@@ -99,15 +100,21 @@ def stage_params(stage: str, inputs: GraphInputs) -> dict[str, Any]:
         if "vlm" in b:
             d["backend"] = b["vlm"]
         return d
+    edits = dict(inputs.source_edits)
     if stage == "rollouts":
         d = {"n": c.n_rollouts, "t": c.n_frames, "seed": c.seed}
         if "video" in b:
             d["backend"] = b["video"]
+        if edits.get(stage, 1) > 1:  # only then, so that sessions stored before keep their fingerprints
+            d["source_edit"] = edits[stage]
         return d
     if stage == "plausibility":
         return {"backend": b["plausibility"], "C": c.plausibility_context, "M": c.plausibility_predict}
     if stage in ("tracking", "depth", "grasp"):
-        return {"backend": b[stage]}
+        d = {"backend": b[stage]}
+        if edits.get(stage, 1) > 1:
+            d["source_edit"] = edits[stage]
+        return d
     if stage == "selection":
         return {"eps": c.eps, "lift_all": c.lift_all, "fallback": c.fallback,
                 "use_diagnostics": c.use_diagnostics, "scope_mode": c.scope_mode,

@@ -22,7 +22,6 @@ from pipeline.constraints import (
     ConstraintWriter,
     RecordedProgramWriter,
     Sandbox,
-    parse_program,
     spatial_cost,
     write_program,
 )
@@ -47,13 +46,24 @@ from pipeline.core.types import (
 )
 from pipeline.execute import TabletopExecutor
 from pipeline.graph.backends import Backends, embedded_backends
+from pipeline.graph.edits import SceneEdits
 from pipeline.graph.engine import NeedsInput, NoRolloutAccepted, StageGraph
-from pipeline.graph.lifting import ensure_lifted, ensure_tracked, note_on_demand, rank_order
+from pipeline.graph.lifting import (
+    ensure_lifted,
+    ensure_tracked,
+    note_on_demand,
+    rank_order,
+)
 from pipeline.graph.needs import missing_input
 from pipeline.graph.records import GraphInputs, StageRecord, fingerprint_of
 from pipeline.grasp import grasp_program_object
 from pipeline.keypoints import KeypointConfig, propose_keypoints
-from pipeline.observation import ImportedScene, TabletopCamera, TabletopConfig, observe_scene
+from pipeline.observation import (
+    ImportedScene,
+    TabletopCamera,
+    TabletopConfig,
+    observe_scene,
+)
 from pipeline.optimize import optimize
 from pipeline.plausibility import score_rollouts
 from pipeline.retarget import retarget
@@ -62,7 +72,7 @@ from pipeline.selection import grasped_mask, rollout_costs, select
 from pipeline.sim import rendered_depth
 
 
-class Trial(StageGraph):
+class Trial(SceneEdits, StageGraph):
     """One scene through the pipeline, stage by stage.
 
     Args:
@@ -100,6 +110,7 @@ class Trial(StageGraph):
         self._keypoint_versions: list[Keypoints] = []  # every edited version, oldest first
         self._depth_cache: dict[int, np.ndarray] = {}
         self._observation_edit = 1  # > 1 once an imported observation was edited (`set_observation`)
+        self._source_edit = {"rollouts": 1, "depth": 1}  # > 1 once their files were replaced (`new_source`)
         # An imported scene without a camera-to-base calibration (world = camera frame): the tool sets it
         # from the session's manifest; execute then says the calibration is missing.
         self.camera_framed = False
@@ -141,63 +152,6 @@ class Trial(StageGraph):
         self.config = cfg
         return [s for s in STAGES if before[s] in ("done", "reused") and self.state(s) == "stale"]
 
-    def set_program(self, source: str, *, origin: str = "edit", backend: str = "user",
-                    metadata: dict[str, Any] | None = None) -> ConstraintProgram:
-        """Store an edited (or imported) constraint program as a new version and make it current."""
-        if metadata is not None:
-            self._vlm_meta = dict(metadata)
-        parent = self.programs[-1].version if self.programs else None
-        prog = parse_program(
-            source,
-            version=(parent or 0) + 1,
-            parent_version=parent,
-            origin=origin,
-            backend=backend,
-            metadata=self._vlm_meta or None,
-        )
-        self._edited_source = source
-        self.programs.append(prog)
-        self.outputs["constraints"] = prog
-        self._record("constraints", "done", backend, 0.0, note=f"version {prog.version} ({origin})")
-        return prog
-
-    def set_keypoints(self, keypoints: Keypoints, *, note: str = "edited") -> Keypoints:
-        """Store edited keypoints (moved, added, deleted, renumbered) as a new version.
-
-        Everything that reads keypoints (constraints, tracking, ...) becomes stale. The embedded
-        VLM writes its program again from the edited keypoints unless the user edited the program.
-        """
-        old = self.outputs.get("keypoints")
-        version = (old.version if old is not None else 0) + 1
-        kp = replace(keypoints, version=version)
-        self.outputs["keypoints"] = kp
-        self._keypoint_versions.append(kp)
-        self._record("keypoints", "done", "user", 0.0, note=f"version {version} ({note})")
-        return kp
-
-    def set_observation(self, observation: Observation, *, note: str = "edited") -> Observation:
-        """An imported scene's observation edited (masks drawn, renamed or deleted): a new version.
-
-        Everything downstream goes stale. The embedded tabletop's observation is rendered from its world
-        and cannot be edited.
-        """
-        if self._imported_observation is None:
-            raise ValueError("the embedded tabletop's observation is rendered from its world; only an imported "
-                             "scene's observation can be edited")
-        if not isinstance(observation, Observation):
-            raise TypeError(f"set_observation: expected an Observation, got {type(observation).__name__}")
-        self._imported_observation = observation
-        self._observation_edit += 1
-        self.outputs["observation"] = observation
-        self._record("observation", "done", observation.backend, 0.0, note=f"edit {self._observation_edit} ({note})")
-        return observation
-
-    def propose_keypoints(self, ctx: StageContext | None = None) -> Keypoints:
-        """A fresh keypoint proposal from the current observation's masks, stored as a new version
-        (it replaces an edited set; use it after the masks changed)."""
-        kp = propose_keypoints(self.outputs["observation"], KeypointConfig(), ctx or StageContext())
-        return self.set_keypoints(kp, note=f"proposed from the masks, {kp.count} keypoints")
-
     def restore(self, stage: str, output: Any, *, backend: str, version: int, duration_s: float = 0.0,
                 note: str = "", programs: list[ConstraintProgram] | None = None,
                 params: dict[str, Any] | None = None) -> StageRecord:
@@ -208,6 +162,8 @@ class Trial(StageGraph):
         if stage == "observation" and self._imported_observation is not None:
             self._imported_observation = output
             self._observation_edit = int((params or {}).get("edit_version", 1))
+        if stage in self._source_edit:
+            self._source_edit[stage] = int((params or {}).get("source_edit", 1))
         if stage == "constraints":
             self.programs = list(programs or [output])
             if getattr(output, "origin", "vlm") != "vlm":
@@ -253,6 +209,7 @@ class Trial(StageGraph):
             program_version=None if prog is None else prog.version, edited_source=self._edited_source,
             imported=self._imported_observation is not None, has_world=self.world is not None,
             observation_version=self._observation_edit, executor=self._executor_name(),
+            source_edits=tuple(sorted(self._source_edit.items())),
         )
 
     # ------------------------------------------------------------------ the stages: (output, backend, note)

@@ -222,3 +222,33 @@ def test_reopening_loads_every_stage_whose_inputs_are_there_even_past_a_missing_
         assert trial.run_stage("plausibility").state == "done"  # reads only the rollouts
     finally:
         trial.close()
+
+
+def test_other_rollout_files_under_the_same_name_make_what_follows_stale_also_after_reopening(
+        scene, rollout_files, program_file, tmp_path):
+    from emboalign_viz.app.restore import trial_from_session
+    from emboalign_viz.runner import SessionRecorder
+
+    path = _import(scene, rollout_files, program_file, tmp_path, extrinsics=scene.T_txt)
+    continue_session(path, rerun=False, config_edits={"fallback": "min-cost"})
+    session = Session.load(path)
+    trial = trial_from_session(session)
+    try:
+        assert trial.next_stage() is None
+        trial.on_record = SessionRecorder(trial, session)
+        trial.new_source("rollouts")  # e.g. the page loaded another folder that is also called "videos"
+        assert [trial.state(s) for s in ("observation", "rollouts", "plausibility", "selection", "execute")] == \
+            ["done", "stale", "stale", "stale", "stale"]
+        assert trial.state("keypoints") == "done" and trial.state("constraints") == "done"
+        assert trial.run_stage("rollouts").state == "done"
+    finally:
+        trial.close()
+    session = Session.load(path)
+    assert session.latest_record("rollouts", "done").params["source_edit"] == 2
+    reopened = trial_from_session(session)
+    try:
+        assert reopened.state("rollouts") == "done"
+        assert reopened.state("plausibility") == "stale" and reopened.state("execute") == "stale"
+        assert reopened.next_stage() == "plausibility"
+    finally:
+        reopened.close()
