@@ -15,7 +15,7 @@ from typing import Any
 
 from emboalign_viz.app.restore import restore_import_backends, trial_from_session
 from emboalign_viz.progress import TerminalProgress
-from emboalign_viz.runner import SessionRecorder, load_program_file, summarize
+from emboalign_viz.runner import SessionRecorder, load_usable_program, summarize
 from emboalign_viz.store import Session, SessionError
 from pipeline.constraints.constants import with_constant
 from pipeline.core.context import StageContext
@@ -100,6 +100,11 @@ def continue_session(
     """
     t0 = time.perf_counter()
     session = Session.load(Path(path))
+    if program is not None:  # a program that cannot be used is refused before the session changes
+        try:
+            loaded_program = load_usable_program(Path(program))
+        except ValueError as e:
+            raise ContinueError(str(e).replace("; no session was made", "; the session was not changed")) from None
     choice = _merged_choice(session, backends)
     trial = trial_from_session(session)
     rec = None
@@ -125,7 +130,7 @@ def continue_session(
         recorder = SessionRecorder(trial, session, rec, None if quiet_progress else progress)
         trial.on_record = recorder
         if program is not None:
-            source, meta = load_program_file(Path(program))
+            source, meta = loaded_program
             trial.set_program(source, origin="import", backend=f"file:{Path(program).name}", metadata=meta)
         if grasp_keypoint is not None:
             _set_grasp_keypoint(trial, int(grasp_keypoint))

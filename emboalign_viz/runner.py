@@ -10,7 +10,7 @@ import os
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -24,6 +24,7 @@ from pipeline.core.types import STAGES
 from pipeline.execute import is_judged, verdict_word
 from pipeline.graph import StageRecord, Trial
 from pipeline.graph.backends import apply_choice
+from pipeline.graph.edits import program_failure
 
 
 def resolve_store(store: Path | None) -> Path:
@@ -70,6 +71,19 @@ def load_program_file(path: Path) -> tuple[str, dict | None]:
         raise ValueError(f"{path}: cannot read the constraint program ({e.strerror})") from None
 
 
+def load_usable_program(path: Path) -> tuple[str, dict | None]:
+    """`load_program_file`, then refuse a program that cannot be used at all before any session is made.
+
+    Raises:
+        ValueError: the file cannot be read, or no constraint of it compiles (its line and message).
+    """
+    source, meta = load_program_file(path)
+    failure = program_failure(parse_program(source, origin="import", backend="user", metadata=meta))
+    if failure is not None:
+        raise ValueError(f"{path}: the constraint program cannot be used: {failure}; no session was made")
+    return source, meta
+
+
 def export_program_rekep(program_path: Path, folder: Path) -> None:
     """Write the program at `program_path` (a .py file or a ReKep folder) as a ReKep folder."""
     source, meta = load_program_file(program_path)
@@ -80,11 +94,13 @@ def export_program_rekep(program_path: Path, folder: Path) -> None:
 class SessionRecorder:
     """Stores every stage output in the session and logs it to Rerun, as the trial runs."""
 
-    def __init__(self, trial: Trial, session, rec=None, progress: TerminalProgress | None = None) -> None:
+    def __init__(self, trial: Trial, session, rec=None, progress: TerminalProgress | None = None, *,
+                 open_rec: Callable[[], Any] | None = None) -> None:
         self.trial = trial
         self.session = session
         self.rec = rec
         self.progress = progress
+        self._open_rec = open_rec  # opens the recording once the session's folder is final (its first record)
         self._saved_counts: dict[str, int] = {}
 
     def __call__(self, record: StageRecord, output: Any) -> None:
@@ -98,6 +114,8 @@ class SessionRecorder:
             if record.stage == "keypoints" and record.backend == "user":
                 common["origin"] = "edit"
             s.save_output(record.stage, output, **common)
+            if self.rec is None and self._open_rec is not None:
+                self.rec, self._open_rec = self._open_rec(), None
             self._log(record.stage, output)
             if record.stage == "constraints" and output.origin == "vlm":
                 self._save_vlm_exchange(record.version)
@@ -271,6 +289,8 @@ def format_summary(summary: dict[str, Any]) -> str:
     for s, st in summary.get("stages", {}).items():
         if st is not None and st["state"] == "needs-input":
             lines.append(f"needs     {s}: {st['note']}")
+        if st is not None and st["state"] == "failed":
+            lines.append(f"failed    {s}: {st['error']}")
     lines.append("backends  " + ", ".join(f"{k}={v}" for k, v in summary["backends"].items()))
     if summary.get("wall_s") is not None:
         lines.append(f"wall      {summary['wall_s']:.1f} s")
@@ -297,6 +317,10 @@ def run_headless(
 ) -> dict[str, Any]:
     """Run every stage on the embedded tabletop, store the session, return the summary.
 
+    A `program` that cannot be read, or of which no constraint compiles (`load_usable_program`), is
+    refused with a ValueError before any session is made: `emboalign-viz run` exits 2 with the file, the
+    line and the parser's message. The session is a draft, never listed, until its first stage record.
+
     Args:
         config: the trial's parameters (validated).
         store: session store root (see `resolve_store`).
@@ -313,21 +337,26 @@ def run_headless(
     t0 = time.perf_counter()
     store_obj = SessionStore(resolve_store(store))
     store_obj.ensure_writable()
+    # Everything that can refuse the run does so before the session exists; the session itself is a
+    # draft (hidden, never listed) until its first stage record is written, and is removed if the run
+    # stops before that.
+    loaded = load_usable_program(program) if program is not None else None
     world = make_world(config.task, config.seed, config.width, config.height)
-    session = store_obj.create(config, world.instruction, tags=tags, task=config.task)
-    session.save_eval_only("world", world.to_dict())
-    rec = open_recording(session) if rerun else None
+    session = store_obj.create(config, world.instruction, tags=tags, task=config.task, draft=True)
     progress = TerminalProgress(quiet=quiet_progress)
     trial = Trial(config, world=world)
-    if backends is not None and not backends.is_embedded:
-        apply_choice(trial, backends)
-        session.set_backends(backends.to_dict())
-    recorder = SessionRecorder(trial, session, rec, None if quiet_progress else progress)
-    trial.on_record = recorder
     result: dict[str, Any]
+    recorder = None
     try:
-        if program is not None:
-            source, meta = load_program_file(program)
+        session.save_eval_only("world", world.to_dict())
+        if backends is not None and not backends.is_embedded:
+            apply_choice(trial, backends)
+            session.set_backends(backends.to_dict())
+        recorder = SessionRecorder(trial, session, None, None if quiet_progress else progress,
+                                   open_rec=(lambda: open_recording(session)) if rerun else None)
+        trial.on_record = recorder
+        if loaded is not None:
+            source, meta = loaded
             trial.set_program(source, origin="import", backend=f"file:{Path(program).name}", metadata=meta)
         for stage in STAGES:
             progress.begin(stage)
@@ -339,12 +368,15 @@ def run_headless(
             session.add_verdict(ex.verdict)
         if trial_hook is not None:
             trial_hook(trial, session)
-        if rec is not None:
+        if recorder.rec is not None:
             from emboalign_viz import rerun_log  # heavy: rerun loads only when a recording is written
 
-            rerun_log.close_recording(rec)
+            rerun_log.close_recording(recorder.rec)
             session.set_recording()
         result = summarize(trial, session, time.perf_counter() - t0)
+    except BaseException:
+        session.discard_draft()  # a start that wrote no stage leaves no session behind
+        raise
     finally:
         trial.close()
     return result

@@ -7,6 +7,7 @@ and segments with SAM when `sam_checkpoint` (`--sam-checkpoint`, else $EMBOALIGN
 
 from __future__ import annotations
 
+import os
 import socket
 import sys
 import threading
@@ -34,10 +35,17 @@ class PortBusy(Exception):
 
 
 def check_port(host: str, port: int) -> None:
-    """Raise PortBusy if `port` cannot be bound on `host` (port 0 means any free port)."""
+    """Raise PortBusy if `port` cannot be bound on `host` (port 0 means any free port).
+
+    The probe binds as the server will (asyncio's `create_server`, under viser, sets SO_REUSEADDR on
+    POSIX): a port that holds only TIME-WAIT sockets from a server that just stopped is free to reuse,
+    while a port another process listens on is still refused.
+    """
     if port == 0:
         return
     with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        if os.name == "posix":  # on Windows SO_REUSEADDR would let two servers share a port
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
         except OSError as e:

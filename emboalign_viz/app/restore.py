@@ -15,6 +15,7 @@ import numpy as np
 from emboalign_viz.store.schema import SessionError
 from pipeline.constraints.imported import NAME as ANSWER_BACKEND
 from pipeline.constraints.imported import ImportedAnswer
+from pipeline.core.geometry import invert_pose
 from pipeline.core.types import STAGES
 from pipeline.depth.files import FileDepth
 from pipeline.depth.imported import NAME as TRACKS3D_BACKEND
@@ -235,3 +236,22 @@ def scene_name(session) -> str:
     except SessionError:  # no import record (an older or hand-made session)
         rgb = None
     return (Path(rgb).parent.name or Path(rgb).stem) if rgb else "imported scene"
+
+
+def session_base(session, trial, setup, T_base_cam=None) -> tuple[Any, bool, str]:
+    """(T_world_base, calibrated, why) for dispatching `session` with `setup` (a `pipeline.robot.setup.RobotSetup`).
+
+    A camera-framed session's world is its camera, so a base pose given for it (`T_base_cam` from
+    `calibrate`, or the setup's base) is its calibration; any other session keeps its own calibration
+    state and takes the setup's base as is.
+    """
+    framed = bool(session.manifest.get("camera_framed", False)) and trial.world is None
+    if T_base_cam is not None:
+        if not framed:
+            raise ValueError(f"{session.path}: --T-base-cam is for a camera-framed session; this one already has "
+                             "extrinsics (give the robot base with --T-world-base if it is not the world origin)")
+        return invert_pose(T_base_cam), True, "camera-framed session placed by T_base_cam (calibrate's output)"
+    if framed and setup.base_given:
+        return setup.T_world_base, True, f"camera-framed session placed by the base pose ({setup.source})"
+    calibrated = session_calibrated(session, trial)
+    return setup.T_world_base, calibrated, "session extrinsics" if calibrated else "none"

@@ -2,8 +2,14 @@
 
 One browser at a time holds the robot: it connected, and only it can dispatch. Every browser sees the
 live state and can press Stop or Emergency stop. When the app is bound beyond loopback, dispatching
-also needs the token printed on the server's terminal. A dispatch runs on its own thread; its result
-becomes a new version of the execute stage (on the app's worker) with the verdict stored in the session.
+also needs the token printed on the server's terminal.
+
+The link to the controller is held by a dedicated process (`pipeline.robot.dispatch.DispatchProcess`,
+real-time priority where permitted): it streams the ServoJ and watches the feedback, so a busy app (many
+browsers, a running stage) can neither starve the 100 ms feedback watchdog nor delay a Stop. The app
+sends it the prepared plan, Stop and Emergency stop, and reads the live feedback and the result from it.
+A thread of the app waits for the result, which becomes a new version of the execute stage (on the
+app's worker) with the verdict stored in the session.
 """
 
 from __future__ import annotations
@@ -16,13 +22,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from emboalign_viz.app.restore import session_calibrated
+from emboalign_viz.app.restore import session_base, session_calibrated
 from pipeline.execute.base import is_judged
 from pipeline.execute.controller import execution_from_dispatch
 from pipeline.robot import dispatch as dp
-from pipeline.robot.client import DobotClient
 from pipeline.robot.codes import ROBOT_MODES, alarm_meaning
 from pipeline.robot.model import Nova2Model
+from pipeline.robot.setup import check_setup_limits
 from pipeline.robot.sim_loop import attach_tabletop
 from pipeline.robot.simulator import HOME_Q_RAD, start_on_free_loopback
 
@@ -52,6 +58,7 @@ class LinkStatus:
     dispatching: bool = False
     progress: str = ""
     last_outcome: str = ""
+    priority: str = ""  # the scheduling the streaming process obtained
 
 
 class RobotLink:
@@ -68,16 +75,16 @@ class RobotLink:
         self.config = config  # a pipeline.robot.dispatch.DispatchConfig; None: its defaults
         self.token = token
         self._model = model
+        self.setup = None  # a pipeline.robot.setup.RobotSetup (tool, base, joint limits); None: the defaults
         self._lock = threading.RLock()
         self._listeners: list[Listener] = []
-        self.client = None
+        self.process = None  # the DispatchProcess holding the link while connected
         self.holder: int | None = None
         self.host = ""
         self.kind = ""
         self.sim = None  # a SimController this link started itself
         self.follower = None  # the tabletop object following the simulated gripper (sim_loop)
         self.prepared = None
-        self.dispatcher = None
         self.last_record = None
         self.last_error = ""
         self._progress = ""
@@ -108,11 +115,30 @@ class RobotLink:
                 self.last_error = f"listener failed: {type(e).__name__}: {e}"
 
     @property
+    def client(self):
+        """The link to the controller while connected (the `DispatchProcess`; it reads like a client), or None."""
+        return self.process
+
+    @property
+    def priority(self) -> str:
+        """The scheduling the dispatch process obtained ("" while not connected)."""
+        return "" if self.process is None else self.process.priority
+
+    @property
     def model(self) -> Nova2Model:
         """The Nova 2 kinematic model (built on first use)."""
         if self._model is None:
             self._model = Nova2Model()
         return self._model
+
+    def use_setup(self, setup) -> None:
+        """Plan with a `RobotSetup` from now on: its tool and joint limits (the arm model) and its base pose
+        (a camera-framed session placed by it counts as calibrated, as for `dispatch`)."""
+        with self._lock:
+            self.setup = setup
+            self._model = setup.model()
+            self.prepared = None
+        self._notify("prepared")
 
     # ---- connection -------------------------------------------------------------------------
 
@@ -122,23 +148,24 @@ class RobotLink:
         with self._lock:
             if self.holder is not None and self.holder != client_id:
                 return False, "another browser holds the robot: it must disconnect first"
-            if self.client is not None:
+            if self.process is not None:
                 return False, f"already connected to {self.host}"
             kind = kind or ("simulated controller" if host.startswith("127.") or host == "localhost" else "real robot")
             if kind not in SOURCES:
                 return False, f"controller kind: expected one of {', '.join(SOURCES)}, got {kind!r}"
             try:
-                client = DobotClient(host, dashboard_port, feedback_port, timeout_s=timeout_s).connect()
+                process = dp.DispatchProcess(host, dashboard_port, feedback_port, model=self.model,
+                                             config=self.config or dp.DispatchConfig(), timeout_s=timeout_s).start()
             except Exception as e:
                 return False, f"could not connect to {host}:{dashboard_port}/{feedback_port}: {e}"
-            self.client, self.holder, self.host, self.kind = client, client_id, host, kind
+            self.process, self.holder, self.host, self.kind = process, client_id, host, kind
             self.prepared = None
             self._poll_stop = threading.Event()
             self._poller = threading.Thread(target=self._poll, args=(self._poll_stop,), daemon=True,
                                             name="emboalign-robot-status")
             self._poller.start()
         self._notify("holder")
-        return True, f"connected to {host} ({kind})"
+        return True, f"connected to {host} ({kind}); streaming process: {process.priority}"
 
     def start_simulator(self, client_id: int) -> tuple[bool, str]:
         """Start a simulated controller on a free loopback address and connect to it."""
@@ -156,21 +183,18 @@ class RobotLink:
     def disconnect(self, client_id: int | None) -> tuple[bool, str]:
         """Drop the connection (the holder, or None for the app itself). Stops a running dispatch first."""
         with self._lock:
-            if self.client is None:
+            if self.process is None:
                 return False, "not connected"
             if client_id is not None and self.holder != client_id:
                 return False, "only the browser that holds the robot can disconnect it"
-            if self.dispatcher is not None and self.dispatching:
-                self.dispatcher.stop()
-            client, self.client, self.holder = self.client, None, None
+            process, self.process, self.holder = self.process, None, None
+            if self.dispatching:
+                process.stop()
             self._poll_stop.set()
         thread = self._thread
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=5)
-        try:
-            client.close()
-        except Exception:
-            pass
+        process.close()  # never raises; ends the process (a dispatch still running is stopped there)
         self._notify("holder")
         return True, "disconnected"
 
@@ -184,7 +208,7 @@ class RobotLink:
         if self.follower is not None:
             self.follower.detach()
             self.follower = None
-        if self.client is not None:
+        if self.process is not None:
             self.disconnect(None)
         if self.sim is not None:
             self.sim.stop()
@@ -198,11 +222,11 @@ class RobotLink:
 
     def feedback(self):
         """The latest feedback packet, or None."""
-        client = self.client
-        if client is None:
+        process = self.process
+        if process is None:
             return None
         try:
-            return client.latest_feedback(max_age_s=1.0)
+            return process.latest_feedback(max_age_s=1.0)
         except Exception:
             return None
 
@@ -213,28 +237,29 @@ class RobotLink:
 
     @property
     def dispatching(self) -> bool:
-        """Whether a dispatch thread is sending a trial now."""
+        """Whether a dispatch is sending a trial now (the app's thread waits for its result)."""
         return self._thread is not None and self._thread.is_alive()
 
     def status(self) -> LinkStatus:
         """What every browser shows of the robot now (with the alarms' meaning in an error state)."""
         fb = self.feedback()
         errors = self.last_error
-        if fb is not None and int(fb.robot_mode) == 9 and self.client is not None and not self.dispatching:
+        process = self.process
+        if fb is not None and int(fb.robot_mode) == 9 and process is not None and not self.dispatching:
             try:
-                alarms = self.client.alarms()
+                alarms = process.alarms()
                 errors = "; ".join(f"{a}: {alarm_meaning(a)}" for a in alarms) or "error state (no alarm id)"
             except Exception as e:
                 errors = f"error state ({e})"
         rec = self.last_record
         return LinkStatus(
-            connected=self.client is not None, holder=self.holder, host=self.host, kind=self.kind,
+            connected=self.process is not None, holder=self.holder, host=self.host, kind=self.kind,
             mode=None if fb is None else int(fb.robot_mode),
             mode_name="" if fb is None else str(ROBOT_MODES.get(int(fb.robot_mode), "?")),
             q_deg=None if fb is None else tuple(float(x) for x in fb.q_actual),
             tool_pose=None if fb is None else tuple(float(x) for x in fb.tool_vector_actual),
             errors=errors, dispatching=self.dispatching, progress=self._progress,
-            last_outcome="" if rec is None else f"{rec.outcome}: {rec.reason}")
+            last_outcome="" if rec is None else f"{rec.outcome}: {rec.reason}", priority=self.priority)
 
     # ---- plan, dry run, dispatch ------------------------------------------------------------
 
@@ -249,10 +274,15 @@ class RobotLink:
         q = self.current_q() if q_current is None else np.asarray(q_current, dtype=np.float64)
         if q is None:
             q = HOME_Q_RAD.copy()  # not connected: plan from the home pose (dry run only)
-        calibrated = None
-        if st.session is not None:
+        calibrated = T_world_base = None
+        if st.session is not None and self.setup is not None:
+            T_world_base, calibrated, _ = session_base(st.session, st.trial, self.setup)
+        elif st.session is not None:
             calibrated = session_calibrated(st.session, st.trial)
-        prepared = dp.prepare(st.trial, self.model, q, self.config or dp.DispatchConfig(), calibrated=calibrated)
+        prepared = dp.prepare(st.trial, self.model, q, self.config or dp.DispatchConfig(), calibrated=calibrated,
+                              T_world_base=T_world_base)
+        if self.setup is not None:
+            prepared = check_setup_limits(prepared, self.setup)
         with self._lock:
             self.prepared = prepared
         self._notify("prepared")
@@ -261,7 +291,7 @@ class RobotLink:
     def dispatch(self, client_id: int, token: str | None = None) -> tuple[bool, str]:
         """Send the prepared trial (on a thread). Needs: the holder, the token if required, a passing pre-flight."""
         with self._lock:
-            if self.client is None:
+            if self.process is None:
                 return False, "not connected to a controller"
             if self.holder != client_id:
                 return False, "another browser holds the robot"
@@ -275,8 +305,13 @@ class RobotLink:
             if not prepared.preflight.ok:
                 return False, "the pre-flight failed: " + "; ".join(c.detail for c in prepared.preflight.failures)
             self._follow_on_tabletop()
-            self.dispatcher = dp.Dispatcher(self.client, self.model, self.config or dp.DispatchConfig())
-            self._thread = threading.Thread(target=self._run, args=(self.dispatcher, prepared, self.kind),
+            process = self.process
+            try:
+                process.run(prepared, armed=True, model=self.model, config=self.config or dp.DispatchConfig(),
+                            on_progress=self._on_progress)
+            except Exception as e:
+                return False, f"could not start the dispatch: {e}"
+            self._thread = threading.Thread(target=self._run, args=(process, self.kind),
                                             name="emboalign-dispatch", daemon=True)
             self._progress = "starting"
             self._thread.start()
@@ -294,14 +329,14 @@ class RobotLink:
             return
         self.follower = attach_tabletop(self.sim, st.trial.world, st.output("grasp"), model=self.model)
 
-    def _run(self, dispatcher, prepared, kind: str) -> None:
-        def progress(fraction: float, text: str = "") -> None:
-            self._progress = f"{100 * fraction:.0f}% {text}".strip()
+    def _on_progress(self, fraction: float, text: str = "") -> None:
+        self._progress = f"{100 * fraction:.0f}% {text}".strip()
 
-        try:
-            record = dispatcher.run(prepared, armed=True, on_progress=progress)
-        except Exception as e:  # reported, never raised into the server
-            self.last_error = f"dispatch failed: {type(e).__name__}: {e}"
+    def _run(self, process, kind: str) -> None:
+        """Wait for the dispatch process's record and store it (on this app thread, not the stream's)."""
+        record = process.wait()
+        if record is None:  # no record: the process failed or ended; reported, never raised into the server
+            self.last_error = process.state().error or "the dispatch ended without a record"
             self._progress = ""
             self._notify("dispatch")
             return
@@ -333,44 +368,37 @@ class RobotLink:
 
     def stop(self) -> tuple[bool, str]:
         """Stop motion now (any browser may)."""
-        d, c = self.dispatcher, self.client
-        if d is not None and self.dispatching:
-            d.stop()
-            return True, "stopping the dispatch"
-        if c is None:
+        process = self.process
+        if process is None:
             return False, "not connected"
-        try:
-            c.stop()
-        except Exception as e:
-            return False, f"Stop failed: {e}"
-        return True, "sent Stop()"
+        dispatching = self.dispatching
+        if not process.stop():  # the process sends it; nothing it streams can follow the Stop()
+            return False, "Stop failed: the streaming process did not confirm it"
+        return True, "stopping the dispatch" if dispatching else "sent Stop()"
 
     def emergency_stop(self) -> tuple[bool, str]:
         """Emergency stop (any browser may); recover with EmergencyStop(0), ClearError, EnableRobot."""
-        d, c = self.dispatcher, self.client
-        if c is None:
+        process = self.process
+        if process is None:
             return False, "not connected"
         try:
-            if d is not None and self.dispatching:
-                d.emergency_stop()
-            else:
-                c.emergency_stop(True)
+            process.emergency_stop()
         except Exception as e:
             return False, f"EmergencyStop failed: {e}"
         return True, "sent EmergencyStop(1)"
 
     def recover(self) -> tuple[bool, str]:
         """Release the emergency stop, clear the error and enable the arm again."""
-        c = self.client
-        if c is None:
+        process = self.process
+        if process is None:
             return False, "not connected"
         try:
             try:
-                c.emergency_stop(False)
+                process.call("emergency_stop", False)
             except Exception:
                 pass  # not pressed
-            c.clear_error()
-            c.enable()
+            process.clear_error()
+            process.enable()
         except Exception as e:
             return False, f"recovery failed: {e}"
         self.last_error = ""

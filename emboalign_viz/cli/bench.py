@@ -1,4 +1,4 @@
-"""`emboalign-viz bench tasks | tracking | optimize | rescore | viewer`: the benchmarks."""
+"""`emboalign-viz bench tasks | tracking | optimize | rescore | viewer | triage | review | dispatch`: the benchmarks."""
 
 from __future__ import annotations
 
@@ -68,6 +68,31 @@ def _emit(args, result, fmt) -> int:
     return 0
 
 
+def add_dispatch_parser(bsub) -> None:
+    """The `bench dispatch` sub-command's options (registered by `emboalign_viz.cli.main`)."""
+    b = bsub.add_parser("dispatch", help="ServoJ stream under load: feedback jitter, stop latency, in-process vs "
+                                         "its own process")
+    b.add_argument("--seconds", type=float, default=10.0, help="length of the timed stream (default 10)")
+    b.add_argument("--stops", type=int, default=8, help="stopped streams per mode (default 8)")
+    b.add_argument("--load", type=int, default=None, help="spinning processes (default: one per core)")
+    b.add_argument("--browsers", type=int, default=4, help="websocket browsers served by the app (default 4)")
+    b.add_argument("--json", action="store_true")
+
+
+def _bench_dispatch(args) -> int:
+    from emboalign_viz.bench.dispatch import bench_dispatch, format_bench_dispatch  # heavy: starts the app
+
+    for name, low in (("seconds", 1.0), ("stops", 1), ("browsers", 0)):
+        if getattr(args, name) < low:
+            raise UsageError(f"--{name}: expected >= {low}, got {getattr(args, name)}")
+    if args.load is not None and args.load < 0:
+        raise UsageError(f"--load: expected >= 0, got {args.load}")
+    with contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext():
+        result = bench_dispatch(seconds=args.seconds, stops=args.stops, load=args.load, browsers=args.browsers,
+                                quiet=args.json)
+    return _emit(args, result, format_bench_dispatch)
+
+
 def cmd_bench(args) -> int:
     """Run the benchmark `args.bench` names and print its result (with --json as one JSON object)."""
     if args.bench == "tasks":
@@ -109,6 +134,8 @@ def cmd_bench(args) -> int:
                                         bases=args.bases, quiet=args.json), format_bench_triage)
     if args.bench == "review":
         return _emit(args, bench_review(), format_bench_review)
+    if args.bench == "dispatch":
+        return _bench_dispatch(args)
     if args.bench == "optimize":
         result = bench_optimize_cli(T=args.frames)
     else:

@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from emboalign_viz.cli.bench import cmd_bench
+from emboalign_viz.cli.bench import add_dispatch_parser, cmd_bench
 from emboalign_viz.cli.common import UsageError
 from emboalign_viz.cli.constraints import cmd_constraints
 from emboalign_viz.cli.gpu import cmd_gpu_check
@@ -148,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true")
     b = bsub.add_parser("review", help="explain / badge / triage timings against their targets")
     b.add_argument("--json", action="store_true")
+    add_dispatch_parser(bsub)
 
     p = sub.add_parser("constraints", help="constraint programs")
     csub = p.add_subparsers(dest="constraints", required=True)
@@ -198,6 +199,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arm", action="store_true", help="send the trial (without it only the pre-flight runs)")
     p.add_argument("--source", choices=("simulated-controller", "real-robot"), default=None,
                    help="verdict source (default: simulated-controller for a loopback host, else real-robot)")
+    p.add_argument("--robot-config", type=Path, default=None, metavar="FILE",
+                   help="robot config (.toml or .json): tool, base and joint limits (docs/robot.md)")
+    p.add_argument("--tool-offset", default=None, metavar="POSE",
+                   help="TCP in the flange frame: x,y,z[,rx,ry,rz] (m, deg), 16 numbers of a 4x4, or a file "
+                        "(default 0,0,0.166: the tabletop gripper)")
+    p.add_argument("--T-world-base", dest="T_world_base", default=None, metavar="POSE",
+                   help="robot base in the session's world: a 4x4 file or values as --tool-offset (default identity)")
+    p.add_argument("--T-base-cam", dest="T_base_cam", type=Path, default=None, metavar="FILE",
+                   help="camera-framed session only: the camera in the robot base (calibrate's T_base_cam.txt)")
+    p.add_argument("--json", action="store_true", help="end with one JSON object on the last stdout line")
+
+    p = sub.add_parser("calibrate", help="camera-to-robot hand-eye calibration from ChArUco images and flange poses")
+    p.add_argument("--images", type=Path, default=None, metavar="DIR", help="folder of board images")
+    p.add_argument("--poses", type=Path, default=None, metavar="FILE",
+                   help="poses JSON, the flange pose per image (default DIR/poses.json; docs/robot.md)")
+    p.add_argument("--board", required=True, metavar="SPEC",
+                   help="ChArUco board in metres, e.g. squares_x=7,squares_y=5,square=0.03,marker=0.022,"
+                        "dict=DICT_5X5_100 (legacy=1: a board from OpenCV < 4.6)")
+    p.add_argument("--intrinsics", type=Path, default=None, metavar="K", help="3x3 K as text or JSON (as import reads)")
+    p.add_argument("--dist", default=None, help="distortion k1,k2,p1,p2[,k3] (default none: rectified images)")
+    p.add_argument("--mode", choices=("eye-to-hand", "eye-in-hand"), default="eye-to-hand",
+                   help="eye-to-hand: camera fixed, board on the flange (default); eye-in-hand: camera on the flange")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (default DIR/calibration)")
+    p.add_argument("--scene-pose", default=None, metavar="POSE",
+                   help="eye-in-hand: flange pose x,y,z mm, rx,ry,rz deg of the scene image, to write its T_base_cam")
+    p.add_argument("--min-corners", type=int, default=None, help="drop views with fewer ChArUco corners (default 6)")
+    p.add_argument("--max-reproj-px", type=float, default=None, help="drop views with a higher PnP RMS (default 1)")
+    p.add_argument("--max-residual-mm", type=float, default=None,
+                   help="drop views inconsistent with the others by more than this AX=XB residual (default 5)")
+    p.add_argument("--max-residual-deg", type=float, default=None, help="... or by this many degrees (default 0.5)")
+    p.add_argument("--method", default="park", choices=("tsai", "park", "horaud", "andreff", "daniilidis"),
+                   help="cv2.calibrateHandEye method (then refined on every corner's reprojection error)")
+    p.add_argument("--no-refine", action="store_true", help="keep OpenCV's closed form, skip the joint refinement")
+    p.add_argument("--board-image", type=Path, default=None, metavar="PNG", help="write the board to print")
+    p.add_argument("--board-dpi", type=int, default=300, help="printer resolution for --board-image")
     p.add_argument("--json", action="store_true", help="end with one JSON object on the last stdout line")
 
     p = sub.add_parser("import", help="make a session from a real RGB-D scene on disk (docs/import.md)")
@@ -276,9 +312,15 @@ def _cmd_robot(args) -> int:
     return robot.cmd_robot_sim(args) if args.command == "robot-sim" else robot.cmd_dispatch(args)
 
 
+def _cmd_calibrate(args) -> int:
+    from emboalign_viz.cli.calibrate import cmd_calibrate  # heavy: OpenCV's aruco and the robot model
+
+    return cmd_calibrate(args)
+
+
 HANDLERS = {"run": cmd_run, "bench": cmd_bench, "constraints": cmd_constraints, "session": cmd_session,
             "report": cmd_report, "demo": _cmd_app, "open": _cmd_app, "app": _cmd_app,
-            "robot-sim": _cmd_robot, "dispatch": _cmd_robot, "import": cmd_import, "world-model": cmd_world_model,
+            "robot-sim": _cmd_robot, "dispatch": _cmd_robot, "calibrate": _cmd_calibrate, "import": cmd_import, "world-model": cmd_world_model,
             "explain": _cmd_review, "triage": _cmd_review,
             "diff": _cmd_review}
 

@@ -11,7 +11,11 @@ from emboalign_viz.store import SessionStore, validate_main
 
 
 def cmd_session(args) -> int:
-    """Check one session directory against the schema, or list a store's sessions as JSON lines."""
+    """Check one session directory against the schema, or list a store's sessions as JSON lines.
+
+    The listing marks a corrupt or invalid session with its ``error`` (the first problem `session validate`
+    would report); a store root that is a file is a SessionError (exit 2).
+    """
     if args.session == "validate":
         return validate_main(args.dir, out=lambda line: sys.stdout.write(line + "\n"))
     store = SessionStore(resolve_store(args.store))

@@ -44,10 +44,15 @@ def build_report(store_root: Path | str | None, *, tasks: Sequence[str] | None =
         include_benchmark: also count benchmark sessions in the main tables (they are always
             reported in their own section too).
 
+    Sessions that `SessionStore.list` flags (a manifest that does not open, an observation whose arrays
+    disagree, an unreadable recording) are not trials: each is named in ``problems`` and counted nowhere.
+
     Raises:
         ValueError: an unknown task name in ``tasks``.
+        SessionError: the store root is a file, not a directory.
     """
     store = SessionStore(store_root if store_root is not None else default_store_root())
+    store.check_root()
     known = (*TASKS, OTHER_TASK)
     for t in tasks or ():
         if t not in known:
@@ -66,7 +71,7 @@ def build_report(store_root: Path | str | None, *, tasks: Sequence[str] | None =
     for summary in store.list(include_corrupt=True):
         seen.add(summary.session_id)
         if summary.error is not None:
-            problems.append(f"{summary.path}: skipped, unreadable: {summary.error}")
+            problems.append(f"{summary.path}: skipped, not counted as a trial: {summary.error}")
             continue
         task = summary.task if summary.task in TASKS else OTHER_TASK
         if tasks and task not in tasks:

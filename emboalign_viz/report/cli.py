@@ -12,6 +12,7 @@ from emboalign_viz.report.charts import failure_chart, png_bytes, success_chart
 from emboalign_viz.report.model import BOOKMARK_KEY_LABELS, BREAKDOWN_MODES, MODE_LABELS, Report
 from emboalign_viz.report.render import failure_modes_csv, markdown_success, success_csv, to_markdown, trials_csv
 from emboalign_viz.store.atomic import atomic_write_bytes
+from emboalign_viz.store.schema import SessionError
 from emboalign_viz.store.sessions import default_store_root
 
 
@@ -49,7 +50,8 @@ def report_cli(store: Path | str | None = None, out: Path | str | None = None, j
                tasks: Sequence[str] | None = None, tags: Sequence[str] | None = None,
                authors: Sequence[str] | None = None, include_benchmark: bool = False,
                write: Callable[[str], None] | None = None, write_err: Callable[[str], None] | None = None) -> int:
-    """`emboalign-viz report`: build, write (default ``<store>/report``), print; 0 ok, 2 bad arguments.
+    """`emboalign-viz report`: build, write (default ``<store>/report``), print; 0 ok, 2 bad arguments
+    (an unknown task, a store root that is a file).
 
     With ``json_out`` the last stdout line is the report as one JSON object.
     """
@@ -58,7 +60,7 @@ def report_cli(store: Path | str | None = None, out: Path | str | None = None, j
     root = Path(store) if store is not None else default_store_root()
     try:
         report = build_report(root, tasks=tasks, tags=tags, authors=authors, include_benchmark=include_benchmark)
-    except ValueError as e:
+    except (ValueError, SessionError) as e:
         write_err(f"emboalign-viz report: {e}")
         return 2
     paths = write_report(report, Path(out) if out is not None else root / "report")

@@ -29,6 +29,7 @@ import math
 import re
 import types
 import typing
+from pathlib import Path
 from typing import Any, Callable
 
 import cv2
@@ -36,6 +37,7 @@ import numpy as np
 
 import pipeline.core.config as _config
 import pipeline.core.types as _types
+from emboalign_viz.store import consistency
 from emboalign_viz.store.schema import SessionError
 from pipeline.core.video import decode_mp4
 
@@ -187,7 +189,8 @@ def _hook_observation(enc: Encoder, obs: _types.Observation) -> dict[str, Any]:
     if png is not None:
         nodes["rgb"] = {"__file__": enc.add_file("rgb.png", png), "format": "png-rgb8"}
     if isinstance(obs.depth, np.ndarray) and not obs.depth.dtype.hasobject:
-        nodes["depth"] = {"__file__": enc.add_file("depth.npy", _npy(obs.depth)), "format": "npy"}
+        nodes["depth"] = {"__file__": enc.add_file("depth.npy", _npy(obs.depth)), "format": "npy",
+                          "dtype": obs.depth.dtype.str, "shape": list(obs.depth.shape)}
     cam = obs.camera
     if (
         isinstance(cam, _types.Camera)
@@ -350,7 +353,7 @@ class Decoder:
             if fmt == "text":
                 return data.decode("utf-8")
             if fmt == "npy":
-                return np.load(io.BytesIO(data), allow_pickle=False)
+                return consistency.checked_npy(np.load(io.BytesIO(data), allow_pickle=False), node, self.json_file)
             if fmt == "png-rgb8":
                 bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
                 if bgr is None:
@@ -364,7 +367,7 @@ class Decoder:
                                      T_world_cam=np.array(d["T_world_cam"], dtype=np.float64),
                                      width=d["width"], height=d["height"])
         except (ValueError, KeyError, TypeError) as e:
-            raise SessionError(name, path, f"could not read as {fmt}: {e}") from None
+            raise SessionError(str(Path(self.json_file).parent / name), path, f"could not read as {fmt}: {e}") from None
         raise self.fail(path, f"unknown side-file format {fmt!r}")
 
     def _decode_dataclass(self, node: dict[str, Any], path: str) -> Any:
@@ -392,9 +395,15 @@ class Decoder:
         if unknown:
             raise self.fail(f"{path}.{sorted(unknown)[0]}", f"unknown field of {name}")
         try:
-            return cls(**values)
+            obj = cls(**values)
         except (TypeError, ValueError) as e:
             raise self.fail(path, f"{name} rejected the stored values: {e}") from None
+        for fname, message in consistency.value_problems(obj):
+            ref = raw.get(fname)
+            side = ref.get("__file__") if isinstance(ref, dict) else None
+            where = str(Path(self.json_file).parent / side) if isinstance(side, str) else self.json_file
+            raise self.fail(f"{path}.{fname}", message, where)
+        return obj
 
 
 _HINTS: dict[type, dict[str, Any]] = {}

@@ -8,11 +8,16 @@ file or a half-written version that the manifest refers to.
 
 One `Session` object owns a session's mutable state within a process (a lock guards the manifest);
 two processes writing the same session at once is not supported.
+
+A session made as a draft (`SessionStore.create(..., draft=True)`) lives in a hidden folder of the
+store, which the listing ignores, until its first stage record is written: then the folder is
+renamed to the session's id. A run that fails before its first stage leaves no session behind.
 """
 
 from __future__ import annotations
 
 import re
+import shutil
 import threading
 from datetime import datetime, timezone
 from pathlib import Path
@@ -52,6 +57,7 @@ class Session:
         self.path = Path(path)
         self.manifest = manifest
         self._lock = threading.RLock()
+        self._publish_to: Path | None = None  # a draft's final directory (renamed there on the first stage record)
 
     @staticmethod
     def start(path: Path, manifest: dict[str, Any]) -> "Session":
@@ -59,6 +65,38 @@ class Session:
         session = Session(path, manifest)
         session._write_manifest()
         return session
+
+    @staticmethod
+    def start_draft(draft: Path, final: Path, manifest: dict[str, Any]) -> "Session":
+        """A new session in the hidden directory ``draft``, renamed to ``final`` on its first stage record."""
+        session = Session.start(draft, manifest)
+        session._publish_to = Path(final)
+        return session
+
+    @property
+    def is_draft(self) -> bool:
+        """Whether the session still lives in its hidden draft folder (no stage record written yet)."""
+        return self._publish_to is not None
+
+    def _publish(self) -> None:
+        """A draft's first stage record is written: rename its folder to the session id."""
+        if self._publish_to is None:
+            return
+        try:
+            self._publish_to.parent.mkdir(parents=True, exist_ok=True)
+            self.path.rename(self._publish_to)
+        except OSError as e:
+            raise SessionError(str(self._publish_to), "(directory)",
+                               f"could not move the new session out of its draft folder {self.path}: "
+                               f"{e.strerror or e}") from None
+        self.path, self._publish_to = self._publish_to, None
+
+    def discard_draft(self) -> bool:
+        """Remove a draft that never got a stage record (a failed start); True when one was removed."""
+        if self._publish_to is None:
+            return False
+        shutil.rmtree(self.path, ignore_errors=True)
+        return True
 
     @staticmethod
     def load(path: Path) -> "Session":
@@ -178,6 +216,7 @@ class Session:
             )
             self.manifest["stages"][stage].append(rec.to_dict())
             self._write_manifest()
+            self._publish()
         return rec
 
     def load_output(self, stage: str, version: int | None = None) -> Any:

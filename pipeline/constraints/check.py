@@ -1,4 +1,10 @@
-"""`emboalign-viz constraints check`: compile and evaluate a program once, report per constraint."""
+"""`emboalign-viz constraints check`: compile and evaluate a program once, report per constraint.
+
+The report is bounded whatever the program: it has at most `ProgramLimits.max_constraints` rows (a
+program over a cap is refused with the cap named), and every name, docstring and message in it is
+capped (`sandbox.caps`), so that the printed report stays a few hundred KB at most. It also says which
+sandbox layers were active (`Sandbox.layers`).
+"""
 
 from __future__ import annotations
 
@@ -12,6 +18,7 @@ import numpy as np
 
 from pipeline.constraints.parse import parse_program
 from pipeline.constraints.rekep import import_rekep
+from pipeline.constraints.sandbox.caps import NAME_CHARS, cap_text
 from pipeline.constraints.sandbox.host import Sandbox
 from pipeline.constraints.sandbox.records import SandboxConfig
 
@@ -44,6 +51,7 @@ class CheckReport:
     num_stages: int
     ee: tuple[float, float, float] | None
     num_keypoints: int
+    layers: dict | None = None  # Sandbox.layers: {layer: {"active": bool, "detail": str}}
 
     @property
     def ok(self) -> bool:
@@ -60,6 +68,7 @@ class CheckReport:
             "num_keypoints": self.num_keypoints,
             "ee": list(self.ee) if self.ee is not None else None,
             "rows": [asdict(r) | {"satisfied": r.satisfied} for r in self.rows],
+            "layers": self.layers,
         }
 
     def format_text(self) -> str:
@@ -67,7 +76,7 @@ class CheckReport:
         lines = [f"program: {self.source_path or '<source>'}  stages: {self.num_stages}  keypoints: {self.num_keypoints}"]
         if self.program_error:
             lines.append(f"program error: {self.program_error}")
-        width = max([len(r.name) for r in self.rows] + [10])
+        width = min(max([len(r.name) for r in self.rows] + [10]), 48)
         for r in self.rows:
             where = f"{r.scope:<4} s{r.stage}"
             if r.error:
@@ -75,6 +84,11 @@ class CheckReport:
             else:
                 mark = "ok  " if r.satisfied else "viol"
                 lines.append(f"  {mark}  {r.name:<{width}}  {where}  {r.value:+.6g}  {r.doc}")
+        if self.layers:
+            on = [k for k, v in self.layers.items() if v.get("active")]
+            off = [f"{k} ({v.get('detail')})" for k, v in self.layers.items() if not v.get("active")]
+            lines.append("sandbox layers active: " + (", ".join(on) or "none") + (
+                "; not active: " + "; ".join(off) if off else ""))
         lines.append("OK: every constraint compiled and evaluated" if self.ok else "NOT OK")
         return "\n".join(lines)
 
@@ -100,6 +114,7 @@ def check_program(
     ee: np.ndarray | None = None,
     *,
     sandbox: Sandbox | None = None,
+    config: SandboxConfig | None = None,
 ) -> CheckReport:
     """Compile a program (a .py/.txt file, a ReKep folder, or source text) and evaluate it once.
 
@@ -108,7 +123,9 @@ def check_program(
         keypoints: (K, 3); defaults to metadata.json's init_keypoint_positions.
         ee: (3,); defaults to keypoints[0].
         sandbox: Reuse a sandbox (a fresh one is started and closed otherwise).
+        config: The fresh sandbox's config (its `program_limits` also cap the parse); default `SandboxConfig()`.
     """
+    config = sandbox.config if sandbox is not None else (config or SandboxConfig())
     path: Path | None = None
     metadata: dict = {}
     if isinstance(source_or_folder, Path) or (
@@ -118,13 +135,14 @@ def check_program(
         if path.is_dir():
             source, metadata = import_rekep(path)
         else:
-            source = path.read_text()
+            source = _read_bounded(path, config.program_limits.max_chars)
             sibling = path.parent / "metadata.json"
             if sibling.is_file():
                 metadata = json.loads(sibling.read_text())
     else:
         source = str(source_or_folder)
-    program = parse_program(source, origin="import", backend="user", metadata=_program_keys(metadata))
+    program = parse_program(source, origin="import", backend="user", metadata=_program_keys(metadata),
+                            limits=config.program_limits)
     if keypoints is None and metadata.get("init_keypoint_positions") is not None:
         keypoints = np.asarray(metadata["init_keypoint_positions"], dtype=np.float64)
     rows: list[CheckRow] = []
@@ -140,31 +158,46 @@ def check_program(
     if kp is not None:
         e = np.asarray(ee if ee is not None else kp[0], dtype=np.float64).reshape(3)
     result = None
-    if kp is not None and program.constraints:
-        own = sandbox is None
-        sb = sandbox or Sandbox(SandboxConfig())
-        try:
+    own = sandbox is None
+    sb = sandbox or Sandbox(config)
+    try:
+        if kp is not None and program.constraints:
             result = sb.evaluate(program, e[None], kp[None], np.zeros(kp.shape[0], bool))
-        finally:
-            if own:
-                sb.close()
+        layers = sb.layers
+    finally:
+        if own:
+            sb.close()
     for i, spec in enumerate(program.constraints):
+        name, doc = cap_text(spec.name, NAME_CHARS), cap_text(spec.doc, NAME_CHARS)
         if result is None:
-            err = spec.error or program_error or "not evaluated"
-            rows.append(CheckRow(spec.name, spec.scope, spec.stage, spec.doc, None, err, None))
+            err = cap_text(spec.error or program_error or "not evaluated")
+            rows.append(CheckRow(name, spec.scope, spec.stage, doc, None, err, None))
             continue
         v = float(result.values[0, i])
         err = result.errors.get(spec.name)
         vec = (result.per_constraint_vectorized or {}).get(spec.name)
-        rows.append(CheckRow(spec.name, spec.scope, spec.stage, spec.doc, v if math.isfinite(v) else None, err, vec))
+        rows.append(CheckRow(name, spec.scope, spec.stage, doc, v if math.isfinite(v) else None,
+                             None if err is None else cap_text(err), vec))
     return CheckReport(
         source_path=str(path) if path else None,
         rows=tuple(rows),
-        program_error=program_error,
+        program_error=None if program_error is None else cap_text(program_error),
         num_stages=program.num_stages,
         ee=tuple(float(x) for x in e) if e is not None else None,
         num_keypoints=0 if kp is None else int(kp.shape[0]),
+        layers=layers,
     )
+
+
+def _read_bounded(path: Path, max_chars: int) -> str:
+    """The file's text, or (for a file too big to hold `max_chars` characters) its first bytes, which
+    the parse then refuses with the cap named: a huge file is never read whole."""
+    limit = 4 * max_chars + 4  # UTF-8: at most 4 bytes a character
+    with path.open("rb") as f:
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        data = data[: max_chars + 1]
+    return data.decode("utf-8", errors="replace")
 
 
 def _program_keys(metadata: dict) -> dict:

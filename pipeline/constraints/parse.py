@@ -9,6 +9,7 @@ each with its scope and stage, and the metadata (stages, stage bounds, grasp key
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from typing import Any
 
 from pipeline.constraints.analysis import analyze, transitive_calls
@@ -17,6 +18,24 @@ from pipeline.core.types import ConstraintProgram, ConstraintSpec
 REKEP_NAME = re.compile(r"^stage(\d+)_(subgoal|path)_constraint(\d+)$")
 STAGE_PREFIX = re.compile(r"^stage(\d+)_")
 CONSTANT_NAMES = ("num_stages", "grasp_keypoints", "release_keypoints", "grasp_keypoint", "stage_bounds")
+
+
+@dataclass(frozen=True)
+class ProgramLimits:
+    """How big a program may be; one over a cap is refused at once, with the cap named."""
+
+    max_constraints: int = 64
+    max_chars: int = 200_000
+
+    def refusal(self, num_chars: int, num_constraints: int | None) -> str | None:
+        """Why a program of this size is refused, or None."""
+        if num_chars > self.max_chars:
+            return (f"the program has {num_chars:,} characters, over the cap of {self.max_chars:,} "
+                    "(ProgramLimits.max_chars): refused without parsing")
+        if num_constraints is not None and num_constraints > self.max_constraints:
+            return (f"the program has {num_constraints:,} constraints, over the cap of {self.max_constraints} "
+                    "(ProgramLimits.max_constraints): refused, none evaluated")
+        return None
 
 
 def is_constraint_name(name: str) -> bool:
@@ -53,6 +72,7 @@ def parse_program(
     origin: str = "vlm",
     backend: str = "embedded:recorded-program",
     metadata: dict | None = None,
+    limits: ProgramLimits | None = None,
 ) -> ConstraintProgram:
     """Parse and validate a constraint program; bad programs carry their errors instead of raising.
 
@@ -64,7 +84,14 @@ def parse_program(
         backend: Who wrote it.
         metadata: ReKep metadata keys (num_stages, grasp_keypoints, release_keypoints, grasp_keypoint,
             stage_bounds). Missing keys fall back to module constants of the same name, then defaults.
+        limits: The caps on the program's size (default `ProgramLimits()`); a program over one has no
+            constraints and a `program_error` that names the cap.
     """
+    limits = limits or ProgramLimits()
+    text = source if isinstance(source, str) else ""
+    refused = limits.refusal(len(text), None)
+    if refused:
+        return _refused(text, refused, version, parent_version, origin, backend)
     mod = analyze(source)
     meta = dict(metadata or {})
     problems: list[str] = [mod.error] if mod.error else []
@@ -91,6 +118,9 @@ def parse_program(
             if bad:
                 error = f"uses helper {bad[0]!r}, which has an error: {mod.functions[bad[0]].error}"
         specs.append(ConstraintSpec(info.name, info.doc, scope, stage, True, error, info.lineno))
+    refused = limits.refusal(len(text), len(specs))
+    if refused:
+        return _refused(text, refused, version, parent_version, origin, backend)
     for name, err in broken_helpers.items():
         if name not in used_helpers:
             problems.append(f"helper {name!r}: {err}")
@@ -138,4 +168,12 @@ def parse_program(
         origin=origin,
         backend=backend,
         program_error="; ".join(problems) or None,
+    )
+
+
+def _refused(source: str, why: str, version, parent_version, origin, backend) -> ConstraintProgram:
+    return ConstraintProgram(
+        source=source, constraints=(), num_stages=1, stage_bounds=(0.0, 1.0), grasp_keypoint=None,
+        grasp_keypoints=(), release_keypoints=(), version=version, parent_version=parent_version,
+        origin=origin, backend=backend, program_error=why,
     )

@@ -16,12 +16,43 @@ from pipeline.core.types import ConstraintProgram, Keypoints, Observation
 from pipeline.keypoints import KeypointConfig, propose_keypoints
 
 
+def program_failure(program: ConstraintProgram) -> str | None:
+    """Why `program` cannot be used at all (None when it can), e.g. "syntax error at line 3: ...".
+
+    A program is unusable when no constraint of it compiled: its source does not parse (the line and
+    the parser's message), it defines no constraint, or every constraint has an error. Scoring rollouts
+    under it would give every rollout a cost of 0, so selection would "accept" one on no evidence. A
+    program where only some constraints failed is usable: those are excluded from costs and marked.
+    """
+    if any(c.error is None for c in program.constraints):
+        return None
+    if not program.constraints:
+        return program.program_error or "the program defines no constraint `def name(end_effector, keypoints)`"
+    first = program.constraints[0]
+    why = f"none of its {len(program.constraints)} constraint(s) compiles (first: {first.name}: {first.error})"
+    return f"{why}; {program.program_error}" if program.program_error else why
+
+
+def program_failure_sentence(program: ConstraintProgram) -> str | None:
+    """`program_failure` as the constraints stage's error (None when the program can be used)."""
+    why = program_failure(program)
+    if why is None:
+        return None
+    return (f"The constraint program (version {program.version}) cannot be used: {why}. Selection, grasp and "
+            f"what follows do not run on it; edit the program and store it again.")
+
+
 class SceneEdits:
     """The edit methods of `Trial` (see there for the attributes they use)."""
 
     def set_program(self, source: str, *, origin: str = "edit", backend: str = "user",
                     metadata: dict[str, Any] | None = None) -> ConstraintProgram:
-        """Store an edited (or imported) constraint program as a new version and make it current."""
+        """Store an edited (or imported) constraint program as a new version and make it current.
+
+        A program that cannot be used at all (`program_failure`: it does not compile, or no constraint of
+        it does) is kept as the current version, so that it can be shown and edited, but the constraints
+        stage is recorded as failed with the reason, and everything that reads it is skipped.
+        """
         if metadata is not None:
             self._vlm_meta = dict(metadata)
         parent = self.programs[-1].version if self.programs else None
@@ -36,7 +67,11 @@ class SceneEdits:
         self._edited_source = source
         self.programs.append(prog)
         self.outputs["constraints"] = prog
-        self._record("constraints", "done", backend, 0.0, note=f"version {prog.version} ({origin})")
+        failure = program_failure_sentence(prog)
+        if failure is not None:
+            self._record("constraints", "failed", backend, 0.0, error=failure, note=f"version {prog.version} ({origin})")
+        else:
+            self._record("constraints", "done", backend, 0.0, note=f"version {prog.version} ({origin})")
         return prog
 
     def set_keypoints(self, keypoints: Keypoints, *, note: str = "edited") -> Keypoints:

@@ -46,7 +46,7 @@ from pipeline.core.types import (
 )
 from pipeline.execute import TabletopExecutor
 from pipeline.graph.backends import Backends, embedded_backends
-from pipeline.graph.edits import SceneEdits
+from pipeline.graph.edits import SceneEdits, program_failure_sentence
 from pipeline.graph.engine import NeedsInput, NoRolloutAccepted, StageGraph
 from pipeline.graph.lifting import (
     ensure_lifted,
@@ -66,7 +66,7 @@ from pipeline.observation import (
 )
 from pipeline.optimize import optimize
 from pipeline.plausibility import score_rollouts
-from pipeline.retarget import retarget
+from pipeline.retarget import describe_fit, retarget
 from pipeline.rollouts import EmbeddedVideoModel, VideoGenerator, propose_rollouts
 from pipeline.selection import grasped_mask, rollout_costs, select
 from pipeline.sim import rendered_depth
@@ -237,11 +237,18 @@ class Trial(SceneEdits, StageGraph):
     def _stage_constraints(self, ctx):
         if self._edited_source is not None and self.program is not None:
             prog = self.program
+            failure = program_failure_sentence(prog)
+            if failure is not None:
+                raise ValueError(failure)
             return prog, prog.backend, f"version {prog.version} ({prog.origin})"
         parent = self.programs[-1].version if self.programs else None
         prog, self._vlm_meta = write_program(self._writer(), self.outputs["observation"], self.outputs["keypoints"],
                                              ctx, version=(parent or 0) + 1, parent_version=parent)
         self.programs.append(prog)
+        failure = program_failure_sentence(prog)
+        if failure is not None:  # a VLM answer without a usable constraint: selection must not run on it
+            self.outputs["constraints"] = prog
+            raise ValueError(failure)
         failed = [c.name for c in prog.constraints if c.error]
         note = f"{len(prog.constraints)} constraints"
         if prog.program_error:
@@ -383,7 +390,7 @@ class Trial(SceneEdits, StageGraph):
         if i is None:
             raise NoRolloutAccepted("no rollout accepted")
         traj = self.retarget_rollout(i)
-        return traj, "kabsch", f"rollout {i}: max rigid-fit residual {np.max(traj.fit_residual) * 1000:.1f} mm"
+        return traj, "kabsch", f"rollout {i}: {describe_fit(traj.fit_residual)}"
 
     def retarget_rollout(self, i: int, grasp: Grasp | None = None) -> Trajectory:
         """xi0 from rollout i (lifting it if needed) and the grasp (the grasp stage's by default)."""

@@ -116,6 +116,41 @@ def retarget(track3d: Track3D, object_kp: np.ndarray, grasp: Grasp, *, smooth_si
     )
 
 
+def describe_fit(residual: np.ndarray) -> str:
+    """The retarget stage's note: the largest finite rigid-fit residual, and the frames without a fit apart.
+
+    A frame has no fit (an infinite residual, see `retarget`) when fewer than `MIN_POINTS` of the grasped
+    object's keypoints are tracked at both frame 0 and that frame, or when they are collinear; counting
+    those as infinite would hide the residual of every frame that was fitted.
+
+    Args:
+        residual: (T,) metres per frame, inf where the frame has no fit.
+    """
+    r = np.asarray(residual, dtype=np.float64)
+    finite = np.isfinite(r)
+    if not finite.any():
+        return (f"no frame has a rigid fit (fewer than {MIN_POINTS} non-collinear object keypoints tracked "
+                f"from frame 0 on)")
+    text = f"max rigid-fit residual {np.max(r[finite]) * 1000:.1f} mm over {int(finite.sum())} fitted frame(s)"
+    gaps = np.flatnonzero(~finite)
+    if gaps.size:
+        text += (f"; {gaps.size} of {r.size} frame(s) without a fit (fewer than {MIN_POINTS} non-collinear "
+                 f"object keypoints tracked there, pose interpolated): t={_runs(gaps)}")
+    return text
+
+
+def _runs(idx: np.ndarray) -> str:
+    """Frame indices as runs, e.g. "3-5,9"."""
+    out, start = [], None
+    for k, t in enumerate(idx):
+        if start is None:
+            start = t
+        if k + 1 == len(idx) or idx[k + 1] != t + 1:
+            out.append(f"{start}" if start == t else f"{start}-{t}")
+            start = None
+    return ",".join(out)
+
+
 def _bridge_gaps(T_world_obj: np.ndarray, good: np.ndarray) -> None:
     """Frames without a fit between two fitted frames get the pose interpolated between them.
 

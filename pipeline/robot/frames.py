@@ -35,3 +35,24 @@ def tool_transform(offset_m: float = DEFAULT_TOOL_OFFSET_M) -> np.ndarray:
     T = np.eye(4)
     T[2, 3] = float(offset_m)
     return T
+
+
+def pose_m_deg_to_T(values) -> np.ndarray:
+    """(x, y, z m[, rx, ry, rz deg]) -> 4x4, the rotation in the wire's convention (R = Rz @ Ry @ Rx).
+
+    The SI form of a tool or base pose as a person writes it: metres, and degrees for readability.
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if v.size not in (3, 6):
+        raise ValueError(f"expected 3 or 6 numbers (x, y, z m[, rx, ry, rz deg]), got {v.size}")
+    T = np.eye(4)
+    if v.size == 6:
+        T[:3, :3] = Rotation.from_euler("xyz", v[3:], degrees=True).as_matrix()
+    T[:3, 3] = v[:3]
+    return T
+
+
+def T_to_pose_m_deg(T: np.ndarray) -> np.ndarray:
+    """4x4 -> (x, y, z m, rx, ry, rz deg), the inverse of `pose_m_deg_to_T`."""
+    T = np.asarray(T, dtype=np.float64)
+    return np.concatenate([T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)])

@@ -129,6 +129,16 @@ def _check_q(q) -> np.ndarray:
     return q
 
 
+def _check_limits(q_min, q_max) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = _check_q(q_min).copy(), _check_q(q_max).copy()
+    for j, name in enumerate(JOINT_NAMES):
+        if not (Q_MIN[j] - 1e-9 <= lo[j] < hi[j] <= Q_MAX[j] + 1e-9):
+            raise ValueError(f"joint limits of {name}: expected {np.rad2deg(Q_MIN[j]):.0f} <= min < max <= "
+                             f"{np.rad2deg(Q_MAX[j]):.0f} deg, got [{np.rad2deg(lo[j]):.1f}, {np.rad2deg(hi[j]):.1f}]")
+    lo.flags.writeable = hi.flags.writeable = False
+    return lo, hi
+
+
 def _check_T(T, name: str = "T_base_tcp") -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):
@@ -156,13 +166,17 @@ def rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
 class Nova2Model:
     """The Nova 2 arm with a tool. Build once; every method is cheap and takes numpy arrays."""
 
-    def __init__(self, T_flange_tcp: np.ndarray | None = None, ik_config: IKConfig | None = None):
+    def __init__(self, T_flange_tcp: np.ndarray | None = None, ik_config: IKConfig | None = None,
+                 q_min=None, q_max=None):
         """Args:
         T_flange_tcp: (4, 4) tool transform; default `tool_transform()` (0.166 m along flange z).
         ik_config: IK settings; default `IKConfig()`.
+        q_min, q_max: (6,) rad joint limits IK keeps to; default Q_MIN, Q_MAX. They may only narrow
+            the arm's limits (a robot config's joint limits, `pipeline.robot.setup`).
         """
         self.T_flange_tcp = _check_T(tool_transform() if T_flange_tcp is None else T_flange_tcp, "T_flange_tcp")
         self.ik_config = ik_config or IKConfig()
+        self.q_min, self.q_max = _check_limits(Q_MIN if q_min is None else q_min, Q_MAX if q_max is None else q_max)
         self._model = pin.buildModelFromUrdf(str(URDF_PATH))
         names = tuple(self._model.names[1:])
         if names != JOINT_NAMES:
@@ -228,7 +242,7 @@ class Nova2Model:
 
     def _solve(self, T_target: np.ndarray, q0: np.ndarray, cfg: IKConfig) -> tuple[np.ndarray, float, float, int]:
         """DLS iterations from q0; returns (q, pos_err, rot_err, iterations)."""
-        q = np.clip(q0, Q_MIN, Q_MAX)
+        q = np.clip(q0, self.q_min, self.q_max)
         p_t, R_t = T_target[:3, 3], T_target[:3, :3]
         lam2 = cfg.damping**2
         m, d, fid = self._model, self._data, self._tcp_id
@@ -244,7 +258,7 @@ class Nova2Model:
             step = np.max(np.abs(dq))
             if step > cfg.max_step_rad:
                 dq *= cfg.max_step_rad / step
-            q = np.clip(q + dq, Q_MIN, Q_MAX)
+            q = np.clip(q + dq, self.q_min, self.q_max)
         raise AssertionError("unreachable")  # the loop always returns
 
     def ik(self, T_base_tcp, q_seed, config: IKConfig | None = None, restarts: int | None = None) -> IKResult:
@@ -280,7 +294,7 @@ class Nova2Model:
         q, pe, re, _ = best
         if ok(best):
             return IKResult(q, True, pe, re, total, "")
-        at_limit = [JOINT_NAMES[j] for j in range(6) if q[j] <= Q_MIN[j] + 1e-6 or q[j] >= Q_MAX[j] - 1e-6]
+        at_limit = [JOINT_NAMES[j] for j in range(6) if q[j] <= self.q_min[j] + 1e-6 or q[j] >= self.q_max[j] - 1e-6]
         why = f"IK did not converge: {pe * 1000:.1f} mm and {re:.3f} rad from the target after {total} iterations"
         if at_limit:
             why += f" ({', '.join(at_limit)} at its limit)"

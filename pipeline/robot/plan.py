@@ -1,9 +1,10 @@
 """Planning and pre-flight of one trial on the Nova 2 (no networking).
 
 `build_program` turns a grasp and the gripper trajectory xi* into segments (approach, descend, close,
-follow, open, retreat); `plan` solves IK for every waypoint and time-parametrises the joint path at the
-ServoJ period so every streamed step respects the joint and TCP speed limits; `preflight` checks a
-plan before anything is dispatched. A refusal is a failed `Check`, never an exception.
+follow, open, retreat); `plan` solves IK for every waypoint and time-parametrises the joint path with
+TOPP-RA (`timing.py`), sampled at the ServoJ period, within the joint velocity and acceleration limits
+and the TCP speed limit; `preflight` checks a plan before anything is dispatched. A refusal is a failed
+`Check`, never an exception.
 
 Frames: targets and the point cloud are in the world frame; `T_world_base` places the robot (identity
 when the world frame is the robot base). TCP z is the approach axis. SI units (m, rad, s).
@@ -18,8 +19,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pipeline.core.config import SERVO_PERIOD_S, TCP_SPEED_MAX_M_S
-from pipeline.core.geometry import matrix_to_rotvec, rotvec_to_matrix
 from pipeline.robot.model import JOINT_NAMES, Q_MAX, Q_MIN, QD_MAX, IKPath, Nova2Model
+from pipeline.robot.timing import (Hold, Limits, Move, densify, joint_line, parametrise, spline_knots,
+                                   stream_kinematics)
 
 SEGMENT_NAMES = ("approach", "descend", "close", "follow", "open", "retreat")
 
@@ -31,6 +33,9 @@ class PlanConfig:
     approach_height_m: float = 0.10  # pre-grasp sits this far back along the grasp's -z (approach) axis
     retreat_height_m: float = 0.10  # retreat this far back along the last pose's -z axis
     joint_speed_frac: float = 0.5  # of QD_MAX
+    # Of QD_MAX per second (rad/s^2): the notes give no acceleration figure, so the plan reaches its
+    # speed limit in no less than joint_speed_frac / joint_accel_frac = 1 s.
+    joint_accel_frac: float = 0.5
     tcp_speed_max_m_s: float = TCP_SPEED_MAX_M_S
     servo_period_s: float = SERVO_PERIOD_S
     table_z_m: float = 0.0
@@ -43,6 +48,8 @@ class PlanConfig:
     cart_step_m: float = 0.005  # straight lines are densified to steps no longer than this
     cart_rot_step_rad: float = 0.05  # ... and rotations no larger than this
     joint_step_rad: float = 0.02  # joint moves are densified to steps no larger than this
+    knot_step_m: float = 0.02  # the timed path is a spline through the IK at each target and points this far apart
+    knot_rot_step_rad: float = 0.2  # ... or this far apart in rotation
     gripper_dwell_s: float = 0.5  # hold still this long for each gripper action
     # Gripper box in the TCP frame (the embedded tabletop's parallel gripper, wrist to fingertips).
     gripper_half_extents_m: tuple[float, float, float] = (0.06, 0.025, 0.086)
@@ -52,6 +59,16 @@ class PlanConfig:
     def joint_speed_limits(self) -> np.ndarray:
         """(6,) rad/s used by the plan."""
         return self.joint_speed_frac * QD_MAX
+
+    @property
+    def joint_accel_limits(self) -> np.ndarray:
+        """(6,) rad/s^2 used by the plan."""
+        return self.joint_accel_frac * QD_MAX
+
+    @property
+    def kinematic_limits(self) -> Limits:
+        """The plan's joint velocity and acceleration limits and its TCP speed limit."""
+        return Limits(self.joint_speed_limits, self.joint_accel_limits, self.tcp_speed_max_m_s)
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,66 +178,6 @@ def build_program(T_world_grasp, T_world_ee_traj, config: PlanConfig = PlanConfi
 
 # Plan ---------------------------------------------------------------------------------------------
 
-
-def densify(T_seq: np.ndarray, step_m: float, rot_step_rad: float) -> np.ndarray:
-    """Straight lines (linear position, geodesic rotation) between poses, steps no larger than the limits.
-
-    Returns (M, 4, 4) starting with T_seq[0]; poses closer than 1 um / 1 urad to the previous are dropped.
-    """
-    out = [T_seq[0]]
-    for A, B in zip(T_seq[:-1], T_seq[1:]):
-        dp = B[:3, 3] - A[:3, 3]
-        w = matrix_to_rotvec(A[:3, :3].T @ B[:3, :3])
-        if np.linalg.norm(dp) < 1e-6 and np.linalg.norm(w) < 1e-6:
-            continue
-        n = max(1, int(np.ceil(max(np.linalg.norm(dp) / step_m, np.linalg.norm(w) / rot_step_rad))))
-        for s in np.arange(1, n + 1) / n:
-            T = np.eye(4)
-            T[:3, :3] = A[:3, :3] @ rotvec_to_matrix(s * w)
-            T[:3, 3] = A[:3, 3] + s * dp
-            out.append(T)
-    return np.stack(out)
-
-
-def _joint_line(q0: np.ndarray, q1: np.ndarray, step: float) -> np.ndarray:
-    """Joint-space line q0 -> q1 without q0, steps no larger than `step` (M, 6)."""
-    n = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / step)))
-    return q0 + (q1 - q0) * (np.arange(1, n + 1) / n)[:, None]
-
-
-def _step_durations(Q: np.ndarray, P: np.ndarray, qd: np.ndarray, v: float) -> np.ndarray:
-    """Per dense step, the time the slowest limit needs (M-1,)."""
-    return np.maximum(np.max(np.abs(np.diff(Q, axis=0)) / qd, axis=1), np.linalg.norm(np.diff(P, axis=0), axis=1) / v)
-
-
-def _resample(s: np.ndarray, Q: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
-    """Sample the piecewise-linear q(s) at the period; the last sample lands on or after the end."""
-    K = int(np.ceil(s[-1] / period - 1e-9)) + 1
-    t = np.arange(K) * period
-    tq = np.minimum(t, s[-1])
-    return t, np.stack([np.interp(tq, s, Q[:, j]) for j in range(6)], axis=1)
-
-
-def _time_parametrise(model: Nova2Model, Q, hold, config: PlanConfig, T_world_base):
-    """Times of the dense path, then resampled at the servo period; TCP curvature is fixed iteratively."""
-    qd, v, period = config.joint_speed_limits, config.tcp_speed_max_m_s, config.servo_period_s
-    P = np.einsum("ij,nj->ni", T_world_base[:3, :3], model.fk_batch(Q)[:, :3, 3])
-    dt = np.maximum(_step_durations(Q, P, qd, v), 1e-12)
-    dt = np.where(hold, np.maximum(dt, config.gripper_dwell_s), dt)
-    for _ in range(20):
-        s = np.concatenate([[0.0], np.cumsum(dt)])
-        t, q = _resample(s, Q, period)
-        p = model.fk_batch(q)[:, :3, 3]
-        ratio = np.linalg.norm(np.diff(p, axis=0), axis=1) / (v * period)
-        if len(ratio) == 0 or ratio.max() <= 1.0 - 1e-12:
-            break
-        # A joint-linear step bows the TCP off its chord: slow the dense steps under each fast sample.
-        for k in np.flatnonzero(ratio > 1.0 - 1e-12):
-            lo, hi = np.searchsorted(s, [t[k], t[k + 1]])
-            dt[max(lo - 1, 0):hi] *= ratio[k] * 1.01
-    return s, t, q
-
-
 def plan(program: list[Segment], model: Nova2Model, q_current, config: PlanConfig = PlanConfig(),
          T_world_base: np.ndarray | None = None) -> Plan:
     """Solve IK for the program from q_current and time-parametrise it at the servo period.
@@ -232,20 +189,21 @@ def plan(program: list[Segment], model: Nova2Model, q_current, config: PlanConfi
     T_base_world = np.linalg.inv(T_world_base)
     q = np.asarray(q_current, dtype=np.float64).reshape(6).copy()
     ik_cfg = dataclasses.replace(model.ik_config, max_joint_step_rad=config.max_joint_jump_rad)
-    Q, seg_of, hold = [q], [0], []
-    iks, ik_seg, ik_T, events = [], [], [], []
+    items: list[Move | Hold] = []
+    iks, ik_seg, ik_T, events = [], [], [], []  # events: (timeline item, ToolDO value)
     for si, seg in enumerate(program):
         if seg.kind == "gripper":
-            events.append((len(Q) - 1, int(seg.gripper)))
-            Q.append(q.copy()), seg_of.append(si), hold.append(True)
+            events.append((len(items), int(seg.gripper)))
+            items.append(Hold(q.copy(), si, config.gripper_dwell_s))
             continue
+        q_from = q.copy()
         if seg.kind == "joint":
             targets, qs = seg.T_world_tcp, []
             for T in targets:
                 r = model.ik(T_base_world @ T, q, ik_cfg)
                 iks.append(IKPath(r.q[None], np.array([r.reachable]), np.array([r.pos_err_m]),
                                   np.array([r.rot_err_rad]), [r.reason]))
-                qs.append(_joint_line(q, r.q, config.joint_step_rad))
+                qs.append(joint_line(q, r.q, config.joint_step_rad))
                 q = r.q
             qs = np.concatenate(qs)
         elif seg.kind == "cartesian":
@@ -256,33 +214,26 @@ def plan(program: list[Segment], model: Nova2Model, q_current, config: PlanConfi
                 continue
             path = model.ik_path(T_base_world @ targets, q, ik_cfg)
             iks.append(path)
-            qs, q = path.q, path.q[-1]
+            chain = np.concatenate([start[None], targets])
+            pinned = np.array([np.any(np.all(np.abs(seg.T_world_tcp - T) < 1e-9, axis=(1, 2))) for T in chain])
+            knots = spline_knots(chain, pinned, config.knot_step_m, config.knot_rot_step_rad)
+            qs = path.q[knots[1:] - 1]
         else:
             raise ValueError(f"segment {seg.name!r}: kind should be joint, cartesian or gripper, got {seg.kind!r}.")
+        items.append(Move(np.concatenate([q_from[None], qs]), si))
+        q = qs[-1].copy()
         ik_seg += [si] * len(targets)
         ik_T.append(np.asarray(targets))
-        Q += list(qs)
-        seg_of += [si] * len(qs)
-        hold += [False] * len(qs)
-    Q = np.asarray(Q)
-    seg_of = np.asarray(seg_of)
-    if len(Q) == 1:  # nothing moves: one sample at the start
-        s, t, q_s = np.zeros(1), np.zeros(1), Q.copy()
-    else:
-        s, t, q_s = _time_parametrise(model, Q, np.asarray(hold), config, T_world_base)
-    dense_idx = np.minimum(np.searchsorted(s, t - 1e-12), len(Q) - 1)
-    return Plan(
-        t=t,
-        q=q_s,
-        T_world_tcp=T_world_base @ model.fk_batch(q_s),
-        segment=seg_of[dense_idx],
-        segment_names=tuple(sg.name for sg in program),
-        gripper_events=tuple((int(np.searchsorted(t, s[i] - 1e-9)), v) for i, v in events),
-        ik=IKPath.concatenate(iks),
-        ik_segment=np.asarray(ik_seg, dtype=int),
-        ik_T_world_tcp=np.concatenate(ik_T) if ik_T else np.zeros((0, 4, 4)),
-        T_world_base=T_world_base,
-    )
+    if items:
+        timed = parametrise(model, items, config.kinematic_limits, config.servo_period_s)
+        t, q_s, segment = timed.t, timed.q, timed.segment
+        gripper_events = tuple((int(np.searchsorted(t, timed.starts[i] - 1e-9)), v) for i, v in events)
+    else:  # nothing moves: one sample at the start
+        t, q_s, segment, gripper_events = np.zeros(1), q[None].copy(), np.zeros(1, dtype=int), ()
+    return Plan(t=t, q=q_s, T_world_tcp=T_world_base @ model.fk_batch(q_s), segment=segment,
+                segment_names=tuple(sg.name for sg in program), gripper_events=gripper_events,
+                ik=IKPath.concatenate(iks), ik_segment=np.asarray(ik_seg, dtype=int),
+                ik_T_world_tcp=np.concatenate(ik_T) if ik_T else np.zeros((0, 4, 4)), T_world_base=T_world_base)
 
 
 # Pre-flight ---------------------------------------------------------------------------------------
@@ -346,6 +297,20 @@ def _check_table(plan: Plan, points: np.ndarray, config: PlanConfig) -> Check:
                                  f"table plus margin, z = {z_min:.3f} m.", int(k))
 
 
+def _check_rate(plan: Plan, name: str, rate: np.ndarray, limits: np.ndarray, unit: str, labels, per_step: bool) -> Check:
+    """rate (N, J) absolute, per step k -> k + 1 (`per_step`, a speed) or per sample k; limits (J,)."""
+    ratio = rate / limits
+    bad = (ratio > 1 + 1e-9).any(1) if ratio.size else np.zeros(0, dtype=bool)
+    if not bad.any():
+        return Check(name, True, f"peak {name} is {float(ratio.max()) if ratio.size else 0.0:.3f} of the limit.")
+    k = int(np.argmax(bad))
+    j = int(np.argmax(ratio[k] > 1 + 1e-9))
+    at, verb, many = (f"{_where(plan, k)} -> {k + 1}", "moves", "steps too fast") if per_step else \
+        (_where(plan, k), "accelerates", "samples too abrupt, the arm at rest before and after the plan")
+    return Check(name, False, f"{at}: {labels[j]} {verb} at {rate[k, j]:.3f} {unit}, limit {limits[j]:.3f} {unit} "
+                              f"({int(bad.sum())} {many}).", k)
+
+
 def _check_speed(plan: Plan, name: str, steps: np.ndarray, limits: np.ndarray, unit: str, labels) -> Check:
     """steps (K-1, J) absolute displacements; limits (J,) per second."""
     dt = np.diff(plan.t)
@@ -353,14 +318,15 @@ def _check_speed(plan: Plan, name: str, steps: np.ndarray, limits: np.ndarray, u
         k = int(np.flatnonzero(dt <= 0)[0])
         return Check(name, False, f"time does not increase from sample {k} to {k + 1} "
                                   f"({plan.t[k]:.4f} s -> {plan.t[k + 1]:.4f} s).", k)
-    speed = steps / dt[:, None]
-    ratio = speed / limits
-    if ratio.size == 0 or ratio.max() <= 1 + 1e-9:
-        peak = float(ratio.max()) if ratio.size else 0.0
-        return Check(name, True, f"peak {name} is {peak:.3f} of the limit.")
-    k, j = np.unravel_index(int(np.argmax(ratio > 1 + 1e-9)), ratio.shape)
-    return Check(name, False, f"{_where(plan, k)} -> {k + 1}: {labels[j]} moves at {speed[k, j]:.3f} {unit}, limit "
-                              f"{limits[j]:.3f} {unit} ({int((ratio > 1 + 1e-9).any(1).sum())} steps too fast).", int(k))
+    return _check_rate(plan, name, steps / dt[:, None], limits, unit, labels, per_step=True)
+
+
+def _check_acceleration(plan: Plan, config: PlanConfig) -> Check:
+    """(v_out - v_in) / period at every sample, the arm at rest before the first and after the last (at the
+    servo period: the timing check refuses other spacings)."""
+    qdd = np.abs(stream_kinematics(plan.q, config.servo_period_s).qdd[1:-1])  # (K, 6): row k is sample k
+    return _check_rate(plan, "joint-acceleration", qdd, config.joint_accel_limits, "rad/s^2", JOINT_NAMES,
+                       per_step=False)
 
 
 def _check_jumps(plan: Plan, config: PlanConfig) -> Check:
@@ -435,8 +401,8 @@ def _check_collision(plan: Plan, model: Nova2Model, config: PlanConfig, cloud: n
 
 def preflight(plan: Plan, model: Nova2Model, config: PlanConfig, q_current, cloud_world=None,
               grasped_mask=None, calibrated: bool = False) -> Preflight:
-    """Check a plan before dispatch: ik, joint-limits, workspace, joint-speed, tcp-speed, timing, table,
-    collision, jumps, start and calibration. Geometry is recomputed from plan.q (what is streamed).
+    """Check a plan before dispatch: ik, joint-limits, workspace, joint-speed, tcp-speed, joint-acceleration,
+    timing, table, collision, jumps, start and calibration. Geometry is recomputed from plan.q (what is streamed).
 
     Args:
         cloud_world: (P, 3) scene points in the world frame, or None.
@@ -466,6 +432,7 @@ def preflight(plan: Plan, model: Nova2Model, config: PlanConfig, q_current, clou
                      JOINT_NAMES),
         _check_speed(plan, "tcp-speed", np.linalg.norm(np.diff(p_tcp, axis=0), axis=1)[:, None],
                      np.array([config.tcp_speed_max_m_s]), "m/s", ("the TCP",)),
+        _check_acceleration(plan, config),
         Check("timing", bool(uniform), f"samples {'are' if uniform else 'are not'} spaced at the "
                                        f"{period:.3f} s servo period ({len(plan.t)} samples, {plan.duration_s:.2f} s)."),
         _check_table(plan, points, config),

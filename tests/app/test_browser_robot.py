@@ -18,8 +18,12 @@ pytestmark = pytest.mark.browser
 def test_dispatch_from_the_page_to_the_simulated_controller(tmp_path, server, browser_context_factory, artifacts):
     state = demo_state(store=tmp_path, config=PipelineConfig(n_rollouts=6, n_frames=24, seed=9))
     app = serve(state, server, url=f"http://127.0.0.1:{server.get_port()}")
-    # A busy test process (an app, a viser server, a browser and a controller): looser watchdogs here;
-    # tests/robot checks the 100 ms feedback and 0.08 rad deviation defaults.
+    # Looser limits here, though the stream runs in the link's own process: the controller is the app's own
+    # "Start simulated controller", which runs inside this busy test process (app, viser server, stages, with
+    # a browser beside it), and its 8 ms tick stalls there: feedback gaps past 100 ms (seen: 172 ms) and an
+    # arm lagging its commands by more than 0.08 rad (seen: 0.10-0.18 rad). That is the stand-in arm starved,
+    # not the stream, and this test is about the page's flow. The defaults are checked under load with the
+    # controller in its own process in tests/robot/test_dispatch_under_load.py.
     app.robot.config = DispatchConfig(feedback_timeout_s=0.5, max_tracking_error_rad=0.3)
     try:
         state.submit("all")

@@ -147,3 +147,26 @@ def test_stop_from_any_browser_and_token_when_reachable(robot_app):
     app.robot.client_left(view.client_id)
     assert app.robot.client is None and app.robot.holder is None
     other.remove()
+
+
+def test_a_robot_setup_moves_the_base_and_narrows_the_limits_of_the_next_preflight(robot_app, tmp_path):
+    from pipeline.robot.setup import load_robot_setup
+
+    app = robot_app()
+    view = app.view_for_server()
+    click(view.robot.preflight_button)
+    before = app.robot.prepared
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text("[base]\npose = [0.05, 0.0, 0.0]\n\n[joint_limits]\n"
+                   "min_deg = [-350, -180, -156, -360, -360, -360]\nmax_deg = [350, 180, 156, 360, 360, 360]\n")
+    setup = load_robot_setup(cfg)
+    ok, msg = view.robot._use_setup(setup)
+    assert ok and "base" in msg and app.robot.prepared is None
+    click(view.robot.preflight_button)
+    after = app.robot.prepared
+    np.testing.assert_allclose(after.plan.T_world_base, setup.T_world_base)
+    # The same TCP poses from a base 5 cm along x: other joints.
+    n = min(len(after.plan.q), len(before.plan.q))
+    assert np.max(np.abs(after.plan.q[:n] - before.plan.q[:n])) > 0.01
+    names = [c.name for c in after.preflight.checks]
+    assert "setup-joint-limits" in names and "setup-joint-limits" not in [c.name for c in before.preflight.checks]

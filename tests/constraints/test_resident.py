@@ -106,8 +106,11 @@ def test_worker_respawn_resends_inputs_transparently(rollouts):
 
 
 def test_inputs_survive_a_time_out(rollouts):
+    """A Python-level spin is stopped by the worker's own timer (no respawn, inputs stay); one stuck in C
+    (no bytecode boundary for the timer) kills the worker, and a fresh one gets the inputs again."""
     ee, kp, grasped = rollouts
     spin = "def goal_spin(end_effector, keypoints):\n    while True:\n        pass\n"
+    stuck = "def goal_stuck(end_effector, keypoints):\n    return float(sum(range(10 ** 12)))\n"
     program = parse_program(_source(3), metadata=BENCH_METADATA)
     with Sandbox(SandboxConfig(time_limit_s=0.3)) as sb:
         inputs = sb.put_inputs(ee, kp)
@@ -115,6 +118,10 @@ def test_inputs_survive_a_time_out(rollouts):
         t0 = time.monotonic()
         hung = sb.evaluate_inputs(parse_program(spin), inputs, grasped)
         assert time.monotonic() - t0 < 2.0 and "timed out" in hung.errors["goal_spin"]
+        assert sb.respawns == 0 and inputs.wire_id in sb._worker.resident
+        t0 = time.monotonic()
+        hung = sb.evaluate_inputs(parse_program(stuck), inputs, grasped)
+        assert time.monotonic() - t0 < 3.0 and "timed out" in hung.errors["goal_stuck"]
         assert sb.respawns == 1 and inputs.wire_id not in sb._worker.resident
         _same(ok, sb.evaluate_inputs(program, inputs, grasped))  # a fresh worker, inputs sent again
         assert inputs.wire_id in sb._worker.resident

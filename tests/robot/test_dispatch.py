@@ -7,7 +7,6 @@ import json
 import socket
 import threading
 import time
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -22,14 +21,11 @@ from pipeline.robot.protocol import parse_request
 from pipeline.robot.sim_loop import attach_tabletop
 from pipeline.robot.simulator import HOME_Q_RAD, SimController
 
-# A quick plan for the tests that are not about the trial itself (about 1.5 s of streaming).
-# Where the 100 ms feedback watchdog is not what a test checks, it gets 0.5 s: the controller, the client
-# and the dispatcher share one test process on 2 cores, where a thread can stall past 100 ms. The link
-# drop test keeps the default (WATCHDOG).
-FAST = DispatchConfig(plan=PlanConfig(joint_speed_frac=0.9, tcp_speed_max_m_s=0.5, gripper_dwell_s=0.1),
-                      feedback_timeout_s=0.5)
-WATCHDOG = replace(FAST, feedback_timeout_s=DispatchConfig().feedback_timeout_s)
-TOLERANT = DispatchConfig(feedback_timeout_s=0.5)
+# A quick plan for the tests that are not about the trial itself (about 1.5 s of streaming), with the
+# default monitoring: the 100 ms feedback watchdog and the 0.08 rad deviation limit.
+FAST = DispatchConfig(plan=PlanConfig(joint_speed_frac=0.9, tcp_speed_max_m_s=0.5, gripper_dwell_s=0.1))
+WATCHDOG = FAST
+DEFAULT = DispatchConfig()
 
 
 def down_pose(x: float, y: float, z: float) -> np.ndarray:
@@ -95,7 +91,7 @@ def test_full_trial_closes_the_loop_on_the_simulated_controller(trial, sim, clie
     assert len(t) == len(frames) and t[-1] == pytest.approx(prepared.plan.duration_s)
     np.testing.assert_allclose(frames[-1]["tcp"], prepared.plan.T_world_tcp[-1], atol=1e-6)
 
-    record = Dispatcher(client, model, TOLERANT).run(prepared, armed=True)
+    record = Dispatcher(client, model, DEFAULT).run(prepared, armed=True)
 
     assert record.outcome == "completed", record.reason
     assert record.max_tracking_error_rad < 0.03
@@ -158,7 +154,7 @@ def _wait_sent(sim, n, timeout=3.0):
 @pytest.mark.parametrize("link", ["dashboard", "feedback"])
 def test_link_drop_mid_trajectory_is_lost_connection_and_the_arm_halts(sim, client, model, link):
     prepared = small_prepared(model, HOME_Q_RAD)
-    assert WATCHDOG.feedback_timeout_s == 0.1
+    assert WATCHDOG.feedback_timeout_s == 0.1 and WATCHDOG.max_tracking_error_rad == 0.08
     th, box = _run_in_thread(Dispatcher(client, model, WATCHDOG), prepared)
     _wait_sent(sim, 15)
     with sim._lock:  # close the controller's side of the link
@@ -248,7 +244,7 @@ def test_dispatch_cli_on_a_stored_session(session_dir, sim, capsys, monkeypatch)
     from emboalign_viz.store import Session
     from pipeline.robot import dispatch as dp
 
-    monkeypatch.setattr(dp, "DispatchConfig", lambda: TOLERANT)  # see FAST
+    assert dp.DispatchConfig() == DEFAULT  # the CLI streams from its own process with the default limits
 
     assert main(["dispatch", session_dir, "--host", sim.host, "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()

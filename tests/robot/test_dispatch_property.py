@@ -5,7 +5,6 @@ is refused before a single command is sent."""
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -151,8 +150,7 @@ def test_commands_received_by_the_simulator_are_inside_the_limits(seed):
     assert prepared.preflight.ok, prepared.preflight.failures
     host = free_host()
     with SimController(host) as sim, DobotClient(host) as client:
-        # 0.5 s feedback watchdog: one busy test process (see tests/robot/test_dispatch.py FAST).
-        record = Dispatcher(client, MODEL, replace(CONFIG, feedback_timeout_s=0.5)).run(prepared, armed=True)
+        record = Dispatcher(client, MODEL, CONFIG).run(prepared, armed=True)
         sent = [np.deg2rad([float(a) for a in parse_request(txt).args]) for _, txt in sim.received()
                 if txt.startswith("ServoJ")]
         assert not sim.state_snapshot().alarms

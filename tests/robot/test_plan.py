@@ -134,8 +134,8 @@ def test_clean_plan_passes_preflight(base_plan, model, grasp):
     pf = preflight(base_plan, model, PlanConfig(), HOME, cloud, mask, calibrated=True)
     assert pf.ok, [c.detail for c in pf.failures]
     names = [c.name for c in pf.checks]
-    assert names == ["ik", "joint-limits", "workspace", "joint-speed", "tcp-speed", "timing", "table", "collision",
-                     "jumps", "start", "calibration"]
+    assert names == ["ik", "joint-limits", "workspace", "joint-speed", "tcp-speed", "joint-acceleration", "timing",
+                     "table", "collision", "jumps", "start", "calibration"]
     assert "216 grasped-object points exempt" in pf.by_name("collision").detail
 
 

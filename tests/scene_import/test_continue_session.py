@@ -115,6 +115,14 @@ def test_program_and_grasp_keypoint_become_new_versions(scene, rollout_files, pr
     assert session.latest_record("constraints", "done").origin == "import"
     assert session.load_output("grasp").object_name == kp.object_names[g0]
 
+    broken = tmp_path / "broken.py"
+    broken.write_text("def goal(end_effector, keypoints):\n    return (\n")
+    assert main(["run", "--session", path, "--program", str(broken)]) == 2
+    err = capsys.readouterr().err
+    assert "broken.py: the constraint program cannot be used" in err and "line" in err
+    assert "the session was not changed" in err
+    assert Session.load(path).load_output("constraints").version == 3  # nothing was stored
+
     assert main(["run", "--session", path, "--grasp-keypoint", "99"]) == 2
     assert f"--grasp-keypoint 99: expected a keypoint index 0..{kp.count - 1}" in capsys.readouterr().err
 

@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 import viser
 
+from emboalign_viz.app.panels.calibration import CalibrationPanel
 from emboalign_viz.app.robot_link import SOURCES, RobotLink
 from emboalign_viz.app.robot_view import GRIPPER_CENTRE_TCP, GRIPPER_HALF_EXTENTS, ROBOT_RGB, link_meshes, project_robot
 from emboalign_viz.app.state import AppState
@@ -91,6 +92,8 @@ def status_markdown(st, client_id: int) -> str:
         lines.append("tool (mm, deg) " + ", ".join(f"{x:.1f}" for x in st.tool_pose))
     if st.dispatching:
         lines.append(f"⏵ dispatching {st.progress}")
+    if st.priority:
+        lines.append(f"streaming in its own process ({st.priority})")
     if st.errors:
         lines.append(f"⚠ {st.errors}")
     if st.last_outcome:
@@ -144,6 +147,7 @@ class DispatchPanel:
                                       hint="printed on the server's terminal (the app is reachable beyond loopback)")
             self.dispatch_button = gui.add_button("Dispatch…", icon=viser.Icon.SEND, color="green", disabled=True)
             self.message = gui.add_markdown("")
+        self.calibration_views = CalibrationPanel(gui, link, self._say, on_setup=self._use_setup)
         self.connect_button.on_click(lambda _: self.connect())
         self.sim_button.on_click(lambda _: self._say(*self.link.start_simulator(self.client_id)))
         self.disconnect_button.on_click(lambda _: self._say(*self.link.disconnect(self.client_id)))
@@ -234,6 +238,12 @@ class DispatchPanel:
             self.modal.close()
             self.modal = None
 
+    def _use_setup(self, setup) -> tuple[bool, str]:
+        """Use a loaded robot config (tool, base, joint limits) for the next pre-flight."""
+        self.link.use_setup(setup)
+        return True, ("its tool, base and joint limits are used by the next pre-flight" if setup.base_given else
+                      "its tool and joint limits are used by the next pre-flight")
+
     def _say(self, ok: bool, text: str) -> bool:
         self.message.content = ("" if ok else "⚠ ") + text
         if not ok:
@@ -272,6 +282,7 @@ class DispatchPanel:
         self.dispatch_button.disabled = not (st.connected and mine and prepared is not None
                                              and prepared.preflight.ok and not st.dispatching)
         self.dispatch_button.label = "Dispatch…" if free or mine else "Dispatch… (another browser holds the robot)"
+        self.calibration_views.update()
         obs = self.state.output("observation")
         if obs is not None and prepared is not None:
             q = self.link.current_q()
@@ -288,6 +299,7 @@ class DispatchPanel:
             self._dry.remove()
         self.folder.remove()
         self.plan_folder.remove()
+        self.calibration_views.remove()
 
 
 class LiveRobot:

@@ -12,7 +12,7 @@ import hashlib
 from dataclasses import dataclass
 
 from pipeline.constraints.analysis import analyze, may_mutate
-from pipeline.constraints.parse import parse_program
+from pipeline.constraints.parse import ProgramLimits, parse_program
 from pipeline.constraints.sandbox.transform import batched_parts
 
 
@@ -36,10 +36,10 @@ class CompiledProgram:
     mutating: tuple[str, ...] = ()  # constraints that may write their inputs: they get copies
 
 
-def compile_program(source: str) -> CompiledProgram:
+def compile_program(source: str, limits: ProgramLimits | None = None) -> CompiledProgram:
     """Validate (again: never trust a ConstraintProgram's own fields) and build both forms."""
     key = source_key(source)
-    program = parse_program(source)
+    program = parse_program(source, limits=limits)
     mod = analyze(source)
     errors = {c.name: f"{c.name}: {c.error}" for c in program.constraints if c.error}
     names = tuple(c.name for c in program.constraints if not c.error)
@@ -53,3 +53,17 @@ def compile_program(source: str) -> CompiledProgram:
         batched = ()
     scalar = mod.chunks if mod.chunks is not None else source
     return CompiledProgram(key, names, errors, None, scalar, batched, mutating)
+
+
+def unchecked_program(source: str, limits: ProgramLimits | None = None) -> CompiledProgram:
+    """TEST ONLY (`SandboxConfig.test_only_skip_ast_check`): the source as written, no whitelist.
+
+    For the tests that prove the OS layers on their own; the program caps still apply. Every def with
+    the constraint signature runs, in its scalar form, on copies of its inputs.
+    """
+    key = source_key(source)
+    program = parse_program(source, limits=limits)
+    if program.program_error and not program.constraints:
+        return CompiledProgram(key, (), {}, program.program_error, "", "")
+    names = program.names
+    return CompiledProgram(key, names, {}, None, source, (), names)

@@ -2,9 +2,14 @@
 
 `Sandbox` is the host side: it validates and compiles each program again (`compiled.py`), sends it to
 the worker (`process.py`, which says why a process and how the wire works) together with the inputs
-or a reference to them, and collects one column of values per constraint. A batch that overruns its
-deadline kills the worker; the constraint that was running is blamed and a fresh worker finishes the
-rest.
+or a reference to them, and collects one column of values per constraint.
+
+Time (see `SandboxConfig`): each constraint has a deadline that scales with the batch rows, inside a
+total budget per evaluation. The worker's own timer stops a constraint at its deadline and goes on;
+one that does not answer (stuck in C) is killed with the worker, blamed, and a fresh worker finishes
+the rest. When the budget is spent, every constraint not yet run is cut off at once. A time-out is
+remembered for that program version and batch size only (`TimeoutMemory`): the next edit or version
+tries again.
 
 Resident inputs: `put_inputs` uploads rollouts once (when they are lifted) and returns a handle;
 `evaluate_inputs` / `rescore` then send only the program (loaded in the same round trip) and a
@@ -24,8 +29,11 @@ from collections import OrderedDict
 import numpy as np
 
 from pipeline.constraints.cost import scope_mask, spatial_costs
-from pipeline.constraints.sandbox.compiled import CompiledProgram, compile_program, source_key
-from pipeline.constraints.sandbox.process import WorkerDied, WorkerProcess, WorkerTimedOut
+from pipeline.constraints.sandbox.caps import cap_text
+from pipeline.constraints.sandbox.evaluator import BatchEvaluator
+from pipeline.constraints.sandbox.compiled import CompiledProgram, compile_program, source_key, unchecked_program
+from pipeline.constraints.sandbox.process import WorkerDied, WorkerProcess, WorkerTimedOut, layer_report
+from pipeline.constraints.sandbox.timeouts import EvalRun, TimeoutMemory
 from pipeline.constraints.sandbox.records import EvalResult, Rescore, ResidentInputs, SandboxConfig
 from pipeline.core.types import ConstraintProgram
 
@@ -42,16 +50,15 @@ def _check_shapes(ee: np.ndarray, keypoints: np.ndarray) -> None:
 class Sandbox:
     """Evaluates constraint programs in a worker process; a context manager.
 
-    Thread-safe (one batch at a time); usable from any thread. A batch that overruns
-    `time_limit_s` kills the worker, names the constraint that was running, and a fresh worker
-    finishes the rest.
+    Thread-safe (one batch at a time); usable from any thread. A constraint over its deadline gets a
+    time-out error and the others go on; the evaluation as a whole ends within its budget.
     """
 
     def __init__(self, config: SandboxConfig | None = None):
         self.config = config or SandboxConfig()
         self._lock = threading.RLock()
         self._compiled: OrderedDict[str, CompiledProgram] = OrderedDict()
-        self._hung: dict[tuple[str, str], str] = {}  # (key, name) -> error of an earlier overrun
+        self._hung = TimeoutMemory()  # time-outs and module-level failures, per program version and batch size
         self._closed = False
         self.respawns = 0
         self._worker = WorkerProcess(self.config)
@@ -87,12 +94,23 @@ class Sandbox:
             self._respawn()
         self._worker.wait_ready()
 
+    @property
+    def layers(self) -> dict[str, dict]:
+        """Which sandbox layers are active, each {"active": bool, "detail": why / what} (starts the worker)."""
+        with self._lock:
+            self._ensure_ready()
+            return layer_report(self.config, self._worker.layers)
+
     # --- programs
     def _compiled_for(self, program: ConstraintProgram) -> CompiledProgram:
         key = source_key(program.source)
         comp = self._compiled.get(key)
         if comp is None:
-            comp = compile_program(program.source)
+            limits = self.config.program_limits
+            if self.config.test_only_skip_ast_check:
+                comp = unchecked_program(program.source, limits)
+            else:
+                comp = compile_program(program.source, limits)
             self._compiled[key] = comp
             while len(self._compiled) > 64:
                 self._compiled.popitem(last=False)
@@ -227,50 +245,59 @@ class Sandbox:
         names = program.names
         B = ee.shape[0]
         values = np.full((B, len(names)), np.nan)
-        col = {n: i for i, n in enumerate(names)}
         errors: dict[str, str] = {}
         vec: dict[str, bool] = {}
         with self._lock:
             comp = self._compiled_for(program)
             if comp.program_error:
+                why = cap_text(comp.program_error, 1000)
                 for n in names:
-                    errors[n] = f"{n}: not evaluated: program error: {comp.program_error}"
+                    errors[n] = cap_text(f"{n}: not evaluated: program error: {why}")
                 return EvalResult(values, errors, False, names, vec)
             pending = []
+            version = (comp.key, program.version, B)
             for n in names:
                 if n in comp.errors:
-                    errors[n] = comp.errors[n]
+                    errors[n] = cap_text(comp.errors[n])
                 elif n not in comp.names:
-                    errors[n] = f"{n}: not defined as a constraint in the program source"
-                elif (comp.key, n) in self._hung:
-                    errors[n] = self._hung[(comp.key, n)]
+                    errors[n] = cap_text(f"{n}: not defined as a constraint in the program source")
+                elif self._hung.get(version, n):
+                    errors[n] = self._hung.get(version, n)
                 else:
                     pending.append(n)
             if B == 0:
                 return EvalResult(values, errors, True, names, vec)
+            run = EvalRun(comp, version, ee, keypoints, grasped, inputs, values, {n: i for i, n in enumerate(names)},
+                       errors, vec, self.config.per_constraint_s(B), self.config.budget_s(B))
             misses = 0
             while pending:
-                load_error = self._hung.get((comp.key, "<module>"))
+                load_error = self._hung.get(version, "<module>")
+                if not load_error and time.monotonic() >= run.t_end:
+                    for n in pending:
+                        errors[n] = cap_text(f"{n}: not evaluated: the evaluation's time budget of {run.budget_s:.3g} s "
+                                             f"ran out ({len(pending)} constraints cut off together)")
+                    break
                 if not load_error:
                     self._ensure_ready()
                     before = len(pending)
-                    pending, load_error = self._run_batch(comp, pending, ee, keypoints, grasped, inputs, values, col, errors, vec)
+                    pending, load_error = self._run_batch(run, pending)
                     misses = misses + 1 if len(pending) == before else 0
                     if misses > 3 and pending:
                         load_error = "the worker keeps losing the program or its inputs"
                 if load_error:
                     for n in pending:
-                        errors[n] = f"{n}: not evaluated: {load_error}"
+                        errors[n] = cap_text(f"{n}: not evaluated: {load_error}")
                     break
         return EvalResult(values, errors, bool(vec) and all(vec.values()), names, vec)
 
-    def _run_batch(self, comp, pending, ee, kps, grasped, inputs, values, col, errors, vec):
+    def _run_batch(self, run: EvalRun, pending: list[str]) -> tuple[list[str], str | None]:
         """One round trip (the program is loaded in the same one when the worker lacks it).
 
         Returns (constraints still to evaluate, program-level error or None).
         """
-        worker = self._worker
-        done: set[str] = set()
+        worker, comp, inputs, cfg = self._worker, run.comp, run.inputs, self.config
+        ee, kps = run.ee, run.kps
+        done: list[str] = []
         load = comp.key not in worker.loaded
         spec = (comp.scalar_source, comp.batched_source, comp.mutating) if load else None
         if inputs is not None and inputs.wire_id in worker.resident:
@@ -280,28 +307,37 @@ class Sandbox:
         else:
             ref, arrays = ("inline", ee.shape, kps.shape), (ee, kps)
         try:
-            worker.send(("run", comp.key, spec, tuple(pending), ref, grasped, worker.take_drops()), arrays)
+            left = max(run.t_end - time.monotonic(), 1e-3)
+            timing = (run.per_s, left)
+            worker.send(("run", comp.key, spec, tuple(pending), ref, run.grasped, worker.take_drops(), timing), arrays)
             if load:
                 try:
-                    header, _ = worker.recv(time.monotonic() + self.config.time_limit_s)
+                    header, _ = worker.recv(time.monotonic() + cfg.time_limit_s)
                 except WorkerTimedOut:
-                    err = f"module-level code timed out after {self.config.time_limit_s:g} s"
-                    self._hung[(comp.key, "<module>")] = err
+                    err = f"module-level code timed out after {cfg.time_limit_s:g} s"
+                    self._hung.put(run.version, "<module>", err)
                     self._respawn()
                     return pending, err
                 if "load_error" in header:
-                    self._hung[(comp.key, "<module>")] = str(header["load_error"])
-                    return pending, str(header["load_error"])
+                    err = cap_text(header["load_error"])
+                    self._hung.put(run.version, "<module>", err)
+                    return pending, err
                 if header.get("loaded") != comp.key:
                     raise WorkerDied("unexpected reply")
                 worker.loaded.add(comp.key)
-            deadline = time.monotonic() + self.config.time_limit_s
+            t_last = time.monotonic()
+            hard_end = t_last + left + cfg.kill_grace_s
             while True:
-                header, payload = worker.recv(deadline)
+                deadline = min(t_last + run.per_s + cfg.kill_grace_s, hard_end)
+                header, payload = worker.recv(deadline, max_payload=8 * ee.shape[0])
+                t_last = time.monotonic()
                 if header.get("done"):
                     if ref[0] == "put":
                         worker.resident.add(inputs.wire_id)
                     return [], None
+                if "budget_out" in header:  # the rest are cut off together by the caller
+                    run.t_end = min(run.t_end, t_last)
+                    return [n for n in pending if n not in done], None
                 if "missing" in header:
                     worker.loaded.discard(comp.key)
                     return [n for n in pending if n not in done], None
@@ -309,61 +345,44 @@ class Sandbox:
                     worker.resident.discard(inputs.wire_id if inputs is not None else "")
                     return [n for n in pending if n not in done], None
                 if "input_error" in header:
-                    return [n for n in pending if n not in done], f"the worker could not take the inputs ({header['input_error']})"
-                name = header.get("name")
-                if name not in col or name in done:
+                    why = cap_text(header["input_error"], 500)
+                    return [n for n in pending if n not in done], f"the worker could not take the inputs ({why})"
+                if header.get("j") != len(done):
                     raise WorkerDied("unexpected reply")
+                name = pending[len(done)]
                 vals = np.frombuffer(payload, dtype="<f8")
                 if vals.shape != (ee.shape[0],):
                     raise WorkerDied("malformed values")
-                values[:, col[name]] = vals
+                run.values[:, run.col[name]] = vals
                 if header.get("error"):
-                    errors[name] = str(header["error"])
-                vec[name] = bool(header.get("vectorized"))
-                done.add(name)
+                    run.errors[name] = cap_text(header["error"])
+                    if header.get("timed_out"):
+                        self._hung.put(run.version, name, run.errors[name])
+                run.vec[name] = bool(header.get("vectorized"))
+                done.append(name)
         except WorkerDied as exc:
             if load and comp.key not in worker.loaded:
                 self._respawn()
-                return pending, f"the worker process died while loading the program ({exc})"
-            return self._overrun(comp, pending, done, errors, exc), None
+                return pending, f"the worker process died while loading the program ({cap_text(exc, 500)})"
+            return self._overrun(run, pending, done, exc), None
         except WorkerTimedOut as exc:
-            return self._overrun(comp, pending, done, errors, exc), None
+            return self._overrun(run, pending, done, exc), None
 
-    def _overrun(self, comp, pending, done, errors, exc) -> list[str]:
-        """The worker overran or died mid-batch: blame the running constraint, respawn, go on."""
+    def _overrun(self, run: EvalRun, pending, done, exc) -> list[str]:
+        """The worker did not answer in time or died mid-batch: blame the running constraint, respawn, go on."""
         rest = [n for n in pending if n not in done]
         if rest:
             culprit = rest[0]
             if isinstance(exc, WorkerTimedOut):
-                msg = f"{culprit}: timed out after {self.config.time_limit_s:g} s"
+                msg = f"{culprit}: timed out after {run.per_s:.3g} s (stuck; the worker was killed)"
             else:
                 msg = f"{culprit}: the worker process died ({exc}); memory or CPU limit?"
-            errors[culprit] = msg
-            self._hung[(comp.key, culprit)] = msg
+            run.errors[culprit] = cap_text(msg)
+            self._hung.put(run.version, culprit, run.errors[culprit])
             rest = rest[1:]
         self._respawn()
         return rest
 
-    def evaluator(self, program: ConstraintProgram, grasped: np.ndarray) -> "BatchEvaluator":
+    def evaluator(self, program: ConstraintProgram, grasped: np.ndarray) -> BatchEvaluator:
         """A callable (ee (B,3), keypoints (B,K,3)) -> (B, C) values, nan where a constraint failed."""
         return BatchEvaluator(self, program, np.asarray(grasped, dtype=bool))
-
-
-class BatchEvaluator:
-    """`sandbox.evaluator(program, grasped)`; the last result (with its errors) is kept in `.last`."""
-
-    def __init__(self, sandbox: Sandbox, program: ConstraintProgram, grasped: np.ndarray):
-        self.sandbox = sandbox
-        self.program = program
-        self.grasped = grasped
-        self.last: EvalResult | None = None
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        """The program's constraint names: the columns of the values."""
-        return self.program.names
-
-    def __call__(self, ee: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
-        self.last = self.sandbox.evaluate(self.program, ee, keypoints, self.grasped)
-        return self.last.values
-

@@ -6,6 +6,10 @@ a fork of a threaded server, and not a multiprocessing child either: those re-im
 `__main__` on every respawn and exchange pickles in both directions; here only the trusted parent
 sends pickles (the input arrays follow them as raw bytes) and the worker answers with JSON headers
 plus raw float64 bytes. Host side.
+
+Replies are capped: a header over `max_reply_header_kb` or a payload over what the request can
+produce (8 bytes per row) is a malformed reply, and the worker is killed; the parent never buffers
+more than that. The worker's `ready` says which OS layers it put in place (`layers.py`).
 """
 
 from __future__ import annotations
@@ -87,6 +91,7 @@ class WorkerProcess:
         self.loaded: set[str] = set()  # keys of the programs this worker has loaded
         self.resident: set[str] = set()  # wire ids of the inputs it holds
         self.drops: list[str] = []  # wire ids for it to forget, sent with the next request
+        self.layers: dict[str, dict] = {}  # what the worker's `ready` said about its OS layers
 
     @property
     def alive(self) -> bool:
@@ -98,7 +103,9 @@ class WorkerProcess:
         if not self._ready:
             header, _ = self.recv(time.monotonic() + self.config.start_timeout_s)
             if not header.get("ready"):
-                raise RuntimeError(f"sandbox worker did not start: {header}")
+                raise RuntimeError(f"sandbox worker did not start: {str(header)[:500]}")
+            layers = header.get("layers")
+            self.layers = layers if isinstance(layers, dict) else {}
             self._ready = True
 
     def kill(self) -> None:
@@ -139,12 +146,19 @@ class WorkerProcess:
         except (BrokenPipeError, OSError, ValueError) as exc:
             raise WorkerDied(str(exc)) from exc
 
-    def recv(self, deadline: float) -> tuple[dict, bytes]:
-        """The next reply: (JSON header, raw payload bytes); `WorkerTimedOut` past `deadline`."""
+    def recv(self, deadline: float, max_payload: int = 0) -> tuple[dict, bytes]:
+        """The next reply: (JSON header, raw payload bytes); `WorkerTimedOut` past `deadline`.
+
+        `WorkerDied` for a reply over the caps (header `max_reply_header_kb`, payload `max_payload` bytes).
+        """
         fd = self.proc.stdout.fileno()
+        max_header = self.config.max_reply_header_kb << 10
         while True:
             if len(self._buf) >= 8:
                 hn, pn = struct.unpack(">II", self._buf[:8])
+                if hn > max_header or pn > max_payload:
+                    raise WorkerDied(f"a reply over the cap ({hn} header + {pn} payload bytes; "
+                                     f"at most {max_header} + {max_payload})")
                 if len(self._buf) >= 8 + hn + pn:
                     header = json.loads(bytes(self._buf[8 : 8 + hn]))
                     payload = bytes(self._buf[8 + hn : 8 + hn + pn])
@@ -163,3 +177,19 @@ class WorkerProcess:
                 code = self.proc.wait(timeout=5)
                 raise WorkerDied(f"exit code {code}" if code >= 0 else f"killed by signal {-code}")
             self._buf += chunk
+
+
+def layer_report(config: SandboxConfig, worker_layers: dict) -> dict[str, dict]:
+    """Every sandbox layer, {"active": bool, "detail": str}: the AST whitelist (host) and the worker's."""
+    report = {"ast": {"active": not config.test_only_skip_ast_check,
+                      "detail": "whitelist of node types, names and attributes; restricted builtins and numpy"
+                      if not config.test_only_skip_ast_check else "switched off (test-only setting)"}}
+    for name in ("drop", "net_ns", "user_ns", "seccomp"):
+        got = worker_layers.get(name)
+        if isinstance(got, dict):
+            report[name] = {"active": bool(got.get("active")), "detail": str(got.get("detail", ""))[:500]}
+        else:
+            report[name] = {"active": False, "detail": "the worker did not report it"}
+    report["rlimits"] = {"active": True, "detail": f"address space +{config.memory_mb} MB, no new files or "
+                         "processes, no file growth, CPU backstop"}
+    return report

@@ -10,7 +10,10 @@ replies instead of writing them: the request loop owns the pipe.
 from __future__ import annotations
 import __future__
 
+import errno
 import math
+import signal
+import time
 import traceback
 import types
 from collections import OrderedDict
@@ -21,6 +24,7 @@ import numpy as np
 import runtime as R
 import whitelist as W
 from batched import Batched, Unbatchable
+from caps import cap_text
 
 _ANNOTATIONS = __future__.annotations.compiler_flag
 
@@ -40,6 +44,39 @@ def _code(text: str, filename: str, first_line: int = 1, flags: int = 0):
     else:
         _CODE.move_to_end(key)
     return code
+
+
+class Overrun(BaseException):
+    """Raised by the interval timer in the constraint that overran (a BaseException: no handler of the
+    worker's own that catches `Exception` takes it for the program's error)."""
+
+
+_ARMED = [False]
+
+
+def on_alarm(signum, frame) -> None:
+    """SIGALRM handler: a late alarm (the constraint already returned) is ignored."""
+    if _ARMED[0]:
+        _ARMED[0] = False
+        raise Overrun
+
+
+def _arm(seconds: float) -> None:
+    _ARMED[0] = True
+    signal.setitimer(signal.ITIMER_REAL, max(seconds, 1e-3))
+
+
+def _disarm() -> None:
+    _ARMED[0] = False
+    signal.setitimer(signal.ITIMER_REAL, 0)
+
+
+def describe(exc: BaseException, cfg: dict) -> str:
+    """`Type: message`, capped; a syscall the seccomp filter refused is named as such."""
+    text = f"{type(exc).__name__}: {cap_text(exc)}"
+    if isinstance(exc, OSError) and exc.errno == errno.EPERM and cfg.get("seccomp_active"):
+        text = f"refused by the sandbox's OS layer (seccomp): {text}"
+    return text
 
 
 def _line_of(exc: BaseException) -> int | None:
@@ -101,7 +138,7 @@ class Program:
             except Exception as exc:  # noqa: BLE001 - untrusted code: every failure is a message
                 line = _line_of(exc)
                 where = f" (line {line})" if line else ""
-                v, err = math.nan, f"{type(exc).__name__}: {exc}{where}"
+                v, err = math.nan, describe(exc, self.cfg) + where
             out[i] = v
             if err is not None:
                 errs.append((int(b), err))
@@ -273,16 +310,20 @@ def load(programs: dict, key: str, spec, grasped_ref: list, cfg: dict) -> dict:
         return {"load_error": "module-level code: recursion too deep"}
     except Exception as exc:  # noqa: BLE001
         line = _line_of(exc)
-        return {"load_error": f"module-level code failed: {type(exc).__name__}: {exc}"
-                + (f" (line {line})" if line else "")}
+        return {"load_error": f"module-level code failed: {describe(exc, cfg)}" + (f" (line {line})" if line else "")}
 
 
-def evaluate(prog: Program, names, ee, kps, grasped, grasped_ref: list, cfg: dict, inputs_key=None):
+def evaluate(prog: Program, names, ee, kps, grasped, grasped_ref: list, cfg: dict, inputs_key=None,
+             timing=(math.inf, math.inf)):
     """Evaluate `names` in order, yielding one reply (header, raw float64 values) per constraint, then `done`.
 
     The replies are sent as they come, so that the parent knows which constraint was running when
-    the deadline passed.
+    the deadline passed. `timing` is (seconds per constraint, seconds for them all): a constraint over
+    its time gets a time-out (the timer interrupts it; the worker goes on), and once the total is
+    spent the rest are cut off together with one `budget_out` reply.
     """
+    per_s, budget_s = timing
+    t0 = time.monotonic()
     grasped_ref[0] = grasped
     if ee.flags.writeable:  # shared by every constraint that cannot write (see `mutating`)
         ee.flags.writeable = False
@@ -290,16 +331,31 @@ def evaluate(prog: Program, names, ee, kps, grasped, grasped_ref: list, cfg: dic
         kps.flags.writeable = False
     B = ee.shape[0]
     for j, name in enumerate(names):
+        left = budget_s - (time.monotonic() - t0)
+        if left <= 0:
+            yield {"budget_out": j}, b""  # the last reply of this request (no `done`)
+            return
+        limit = min(per_s, left)
+        timed = math.isfinite(limit)
+        timed_out = False
         try:
-            vals, errs, vec = prog.evaluate(name, ee, kps, inputs_key)
+            try:
+                if timed:
+                    _arm(limit)
+                vals, errs, vec = prog.evaluate(name, ee, kps, inputs_key)
+            finally:
+                if timed:
+                    _disarm()
+        except Overrun:
+            timed_out = True
+            vals, errs, vec = np.full(B, np.nan), [(0, f"timed out after {limit:.3g} s")], False
         except MemoryError:
             vals, errs, vec = np.full(B, np.nan), [(0, f"ran out of memory (limit {cfg['memory_mb']} MB)")], False
         except RecursionError:
             vals, errs, vec = np.full(B, np.nan), [(0, "recursion too deep")], False
         except Exception as exc:  # noqa: BLE001 - never let one constraint take the worker down
-            vals, errs, vec = np.full(B, np.nan), [(0, f"{type(exc).__name__}: {exc}")], False
-        yield (
-            {"j": j, "name": name, "error": _summary(name, errs, B), "vectorized": vec},
-            np.ascontiguousarray(vals, dtype="<f8").tobytes(),
-        )
+            vals, errs, vec = np.full(B, np.nan), [(0, describe(exc, cfg))], False
+        error = f"{name}: timed out after {limit:.3g} s" if timed_out else _summary(name, errs, B)
+        header = {"j": j, "error": error, "vectorized": vec, "timed_out": timed_out}
+        yield header, np.ascontiguousarray(vals, dtype="<f8").tobytes()
     yield {"done": True}, b""

@@ -11,6 +11,12 @@ this process produced.
 Inputs may stay resident between requests (`put`, or `run` with a `put` reference), so that after an
 edit only the new program and a reference travel. Resident arrays are views of immutable `bytes`:
 numpy cannot make them writeable, so no program can change what a later evaluation reads.
+
+Start-up order: warm up numpy's lazy imports, put the OS layers in place (`layers.py`: privilege drop,
+namespaces, seccomp), then the resource limits; `ready` carries which layers are active and why not.
+Time: each constraint runs under an interval timer (`per_constraint_s`, the parent's scaled deadline)
+and the whole request under `budget_s`; when the budget runs out every constraint not yet run is cut
+off at once (`budget_out`), so hanging constraints cost the budget, not their number times the limit.
 """
 
 from __future__ import annotations
@@ -26,7 +32,9 @@ import sys
 from collections import OrderedDict
 
 import numpy as np
-import programs as P  # flat import: this folder is on sys.path
+import caps  # flat imports: this folder is on sys.path
+import layers as L
+import programs as P
 
 _IN = 0
 _OUT = -1  # set in main(): a private duplicate of the stdout pipe
@@ -94,6 +102,8 @@ class _Resident:
 
 
 def _send(header: dict, payload: bytes = b"") -> None:
+    """One reply; every string in the header is capped (`caps.MESSAGE_CHARS`), whatever made it."""
+    header = {k: caps.cap_text(v) if isinstance(v, str) else v for k, v in header.items()}
     h = json.dumps(header).encode()
     data = struct.pack(">II", len(h), len(payload)) + h + payload
     view = memoryview(data)
@@ -102,7 +112,14 @@ def _send(header: dict, payload: bytes = b"") -> None:
         view = view[k:]
 
 
-def _set_limits(cfg: dict) -> None:
+def _open_fds() -> list[int]:
+    """The fds open now (read before the privilege drop, which makes /proc/self/fd unreadable)."""
+    if os.path.isdir("/proc/self/fd"):
+        return [int(x) for x in os.listdir("/proc/self/fd")]
+    return [0, 1, 2, _OUT]
+
+
+def _set_limits(cfg: dict, fds: list[int]) -> None:
     def lim(which, soft, hard=None):
         try:
             resource.setrlimit(which, (soft, soft if hard is None else hard))
@@ -123,7 +140,6 @@ def _set_limits(cfg: dict) -> None:
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     if hasattr(resource, "RLIMIT_NPROC"):
         lim(resource.RLIMIT_NPROC, 0)
-    fds = [int(x) for x in os.listdir("/proc/self/fd")] if os.path.isdir("/proc/self/fd") else [0, 1, 2, _OUT]
     lim(resource.RLIMIT_NOFILE, max(fds) + 1)
     sys.setrecursionlimit(int(cfg["max_recursion"]))
 
@@ -167,11 +183,16 @@ def main(cfg: dict) -> None:
     _OUT = os.dup(1)
     os.dup2(2, 1)  # anything printed by accident goes to stderr, never into the reply pipe
     _warm_up()
-    _set_limits(cfg)
+    fds = _open_fds()
+    wanted = cfg.get("test_only_os_layers")
+    active = L.install(L.LAYERS if wanted is None else tuple(wanted))
+    cfg["seccomp_active"] = active["seccomp"]["active"]
+    _set_limits(cfg, fds)
+    signal.signal(signal.SIGALRM, P.on_alarm)
     programs: dict[str, P.Program] = {}
     resident = _Resident(int(cfg.get("max_resident_mb", 64)) << 20)
     grasped_ref: list = [np.zeros(0, bool)]
-    _send({"ready": True, "pid": os.getpid()})
+    _send({"ready": True, "pid": os.getpid(), "layers": active})
     while True:
         try:
             msg, raw = _recv()
@@ -192,8 +213,8 @@ def main(cfg: dict) -> None:
                 _send({"put_error": f"{type(exc).__name__}: {exc}"})
             del raw
             continue
-        if op == "run":  # ("run", key, load spec | None, names, inputs, grasped, drops) + raw
-            _, key, spec, names, inputs, grasped, drops = msg
+        if op == "run":  # ("run", key, load spec | None, names, inputs, grasped, drops, (per s, budget s)) + raw
+            _, key, spec, names, inputs, grasped, drops, (per_s, budget_s) = msg
             for d in drops:
                 resident.drop(d)
             if spec is not None:
@@ -223,8 +244,9 @@ def main(cfg: dict) -> None:
                     _send({"input_error": f"{type(exc).__name__}: {exc}"})
                     continue
             del raw
-            _cpu_backstop(cfg["time_limit_s"])
-            for header, payload in P.evaluate(prog, names, ee, kps, grasped, grasped_ref, cfg, inputs_key):
+            _cpu_backstop(budget_s)
+            timing = (float(per_s), float(budget_s))
+            for header, payload in P.evaluate(prog, names, ee, kps, grasped, grasped_ref, cfg, inputs_key, timing):
                 _send(header, payload)
             del ee, kps
             continue

@@ -14,6 +14,7 @@ import numpy as np
 from pipeline.core.config import SERVO_PERIOD_S
 from pipeline.robot.model import JOINT_NAMES, Q_MAX, Q_MIN, Nova2Model
 from pipeline.robot.plan import MOVING_LINKS, PlanConfig
+from pipeline.robot.timing import stream_kinematics
 
 
 @dataclass(frozen=True)
@@ -33,9 +34,11 @@ class DispatchConfig:
         return dataclasses.replace(self.plan, servo_period_s=self.servo_period_s)
 
 
-def check_stream(stream: np.ndarray, model: Nova2Model, config: PlanConfig, T_world_base: np.ndarray) -> str:
+def check_stream(stream: np.ndarray, model: Nova2Model, config: PlanConfig, T_world_base: np.ndarray,
+                 q_from: np.ndarray | None = None) -> str:
     """Why the joint stream (S, 6) must not be sent ("" when it may): non-finite values, joint limits,
-    joint speed between consecutive commands, workspace box and table for the TCP and link origins."""
+    joint speed and acceleration between consecutive commands, workspace box and table for the TCP and link
+    origins. `q_from` (6,): the joints the arm rests at before the first command (default: the first command)."""
     if not np.all(np.isfinite(stream)):
         return "the stream has non-finite joint values"
     over = np.argwhere((stream > Q_MAX + 1e-9) | (stream < Q_MIN - 1e-9))
@@ -48,6 +51,16 @@ def check_stream(stream: np.ndarray, model: Nova2Model, config: PlanConfig, T_wo
             k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
             return (f"command {k} -> {k + 1}: {JOINT_NAMES[j]} would move at {ratio[k, j]:.2f} x its speed limit "
                     f"({config.joint_speed_limits[j]:.3f} rad/s)")
+        # Accelerations, from rest before the first command to rest after the last (1% over the plan's limit
+        # is allowed for the join of the lead-in and the plan; the pre-flight checks the plan exactly).
+        sent = stream if q_from is None else np.vstack([np.asarray(q_from, dtype=np.float64).reshape(1, 6), stream])
+        qdd = np.abs(stream_kinematics(sent, config.servo_period_s).qdd)
+        k_shift = 0 if q_from is None else 1
+        ratio = qdd / config.joint_accel_limits
+        if ratio.max() > 1.01:
+            k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+            return (f"command {max(int(k) - 1 - k_shift, 0)}: {JOINT_NAMES[j]} would accelerate at {qdd[k, j]:.2f} rad/s^2, "
+                    f"{ratio[k, j]:.2f} x its limit ({config.joint_accel_limits[j]:.3f} rad/s^2)")
     lo, hi = np.asarray(config.workspace_min_m), np.asarray(config.workspace_max_m)
     z_min = config.table_z_m + config.table_margin_m
     for k, q in enumerate(stream):

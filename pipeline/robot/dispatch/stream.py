@@ -32,6 +32,7 @@ from pipeline.robot.dispatch.prepare import Prepared
 from pipeline.robot.model import JOINT_NAMES, Nova2Model
 from pipeline.robot.plan import Plan, PlanConfig
 from pipeline.robot.protocol import DobotProtocolError
+from pipeline.robot.timing import Move, parametrise
 
 OUTCOMES = ("completed", "stopped", "deviation", "controller-error", "lost-connection", "refused")
 TRACKING_WINDOW = 4  # commands: the arm may lag this many servo periods behind the stream (queue, latency)
@@ -88,12 +89,14 @@ class _Abort(Exception):
         self.outcome, self.reason = outcome, reason
 
 
-def _lead_in(q_from: np.ndarray, q_to: np.ndarray, config: PlanConfig) -> np.ndarray:
-    """Joint-linear commands from the actual joints to the plan's first sample, within the speed limit
-    (M, 6), ending at q_to."""
-    steps = np.abs(q_to - q_from) / (config.joint_speed_limits * config.servo_period_s)
-    n = max(1, int(np.ceil(float(steps.max()) - 1e-9)))
-    return q_from + (q_to - q_from) * (np.arange(1, n + 1) / n)[:, None]
+def _lead_in(q_from: np.ndarray, q_to: np.ndarray, config: PlanConfig, model: Nova2Model) -> np.ndarray:
+    """Commands (M, 6) from the actual joints to the plan's first sample, ending at q_to: the joint line
+    time-parametrised like the plan (TOPP-RA, rest to rest, within the joint speed and acceleration limits
+    and the TCP speed); q_from itself is not sent."""
+    if float(np.max(np.abs(q_to - q_from))) < 1e-9:
+        return np.asarray(q_to, dtype=np.float64)[None].copy()
+    timed = parametrise(model, [Move(np.stack([q_from, q_to]), 0)], config.kinematic_limits, config.servo_period_s)
+    return timed.q[1:]
 
 
 class _Log:
@@ -190,8 +193,8 @@ class Dispatcher:
         if why:
             return record("refused", why)
         q0 = p.q[0]
-        stream = np.concatenate([_lead_in(q_actual, q0, pc), p.q[1:]])
-        bad = check_stream(stream, self.model, pc, p.T_world_base)
+        stream = np.concatenate([_lead_in(q_actual, q0, pc, self.model), p.q[1:]])
+        bad = check_stream(stream, self.model, pc, p.T_world_base, q_from=q_actual)
         if bad:
             return record("refused", f"the command stream fails its own limit check: {bad}")
         offset = len(stream) - len(p.q)  # stream index of plan sample k is k + offset

@@ -4,9 +4,11 @@ It keeps a small controller state machine (power, enable, alarms, e-stop, pause)
 with queue ids and the joint state, moved at the published joint speed (135 deg/s) scaled by
 SpeedFactor and `v`. Poses on the wire are the flange pose (tool 0).
 
-Simplifications: constant-velocity joint profiles (no acceleration phase; `a`, `cp`, `aheadtime`,
-`gain` are checked for range and otherwise ignored); user/tool frames other than 0 are identity;
-PowerOn is immediate.
+Under ServoJ the arm follows the commanded targets with a limited joint acceleration
+(`motion.SERVO_QDD_MAX`), so a stream that asks for more shows tracking error. Simplifications:
+MovJ/MovL run constant-velocity joint profiles (no acceleration phase; `a`, `cp`, `aheadtime`, `gain`
+are checked for range and otherwise ignored); user/tool frames other than 0 are identity; PowerOn is
+immediate.
 
 - `server.py`: `SimController`, the dashboard and feedback servers and the tick thread; `robot_sim_main`.
 - `commands.py`: the command table, which state accepts which command, the reply line.

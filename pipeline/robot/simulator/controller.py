@@ -17,7 +17,8 @@ from pipeline.robot.codes import ALARM_IK_OUT_OF_RANGE, RobotMode, joint_limit_a
 from pipeline.robot.feedback import Feedback
 from pipeline.robot.frames import T_to_dobot_pose
 from pipeline.robot.model import Q_MAX, Q_MIN, QD_MAX, TCP_SPEED_MAX, Nova2Model
-from pipeline.robot.simulator.motion import MotionAlarm, MotionSegment, QueuedCommand, joint_segment, movl_segment
+from pipeline.robot.simulator.motion import (SERVO_QDD_MAX, SERVO_SETTLED_RAD, MotionAlarm, MotionSegment,
+                                              QueuedCommand, follow, joint_segment, movl_segment)
 
 HOME_Q_RAD = np.array([0.0, 0.4684, -1.3719, 0.0, 1.7695, 0.0])  # SRDF home
 
@@ -53,6 +54,10 @@ class ControllerState:
 
     Not thread-safe: every call is made under the server's lock. Flange poses on the wire; `model`
     gives fk_flange, fk and ik (its TCP only matters through the flange-to-TCP transform).
+
+    `q_ref` is the commanded joint reference; `q` the arm. They are equal except after a ServoJ, when the
+    arm follows the reference with limited acceleration (`motion.follow`) until it has caught up with a
+    stopped reference (`tracking`); the controller reports RUNNING until then.
     """
 
     def __init__(self, model: Nova2Model, q0_rad, powered: bool):
@@ -66,6 +71,9 @@ class ControllerState:
 
         self.q = np.asarray(q0_rad, dtype=np.float64).reshape(6).copy()
         self.qd = np.zeros(6)
+        self.q_ref = self.q.copy()
+        self.qdd_max = SERVO_QDD_MAX.copy()
+        self.tracking = False
         self.powered, self.enabled, self.estop, self.paused = bool(powered), False, False, False
         self.speed_factor = 100
         self.queue: collections.deque[QueuedCommand] = collections.deque()
@@ -86,17 +94,19 @@ class ControllerState:
             return RobotMode.POWEROFF
         if not self.enabled:
             return RobotMode.DISABLED
-        busy = self.active is not None or bool(self.queue)
+        busy = self.active is not None or bool(self.queue) or self.tracking
         if busy and self.paused:
             return RobotMode.PAUSE
         return RobotMode.RUNNING if busy else RobotMode.ENABLE
 
     def halt(self) -> None:
-        """Stop at once: drop the queue and the active motion."""
+        """Stop at once where the arm is: drop the queue and the active motion."""
         self.queue.clear()
         self.active = None
         self.paused = False
         self.qd = np.zeros(6)
+        self.q_ref = self.q.copy()
+        self.tracking = False
 
     def alarm(self, *ids: int) -> None:
         """Raise controller alarms: the arm halts and is disabled until ClearError and EnableRobot."""
@@ -110,6 +120,7 @@ class ControllerState:
         """Place the arm at `q_rad` (6,), halting any motion."""
         self.halt()
         self.q = np.asarray(q_rad, dtype=np.float64).reshape(6).copy()
+        self.q_ref = self.q.copy()
 
     # -- motion ----------------------------------------------------------------------------------
 
@@ -141,7 +152,7 @@ class ControllerState:
             return
         q1 = cmd.q
         if cmd.kind == "movj_pose":
-            r = self._ik_flange(cmd.T, self.q)
+            r = self._ik_flange(cmd.T, self.q_ref)
             if not r.reachable:
                 self.alarm(ALARM_IK_OUT_OF_RANGE)
                 return
@@ -150,28 +161,29 @@ class ControllerState:
         if bad is not None:
             self.alarm(bad)
             return
-        dq = np.abs(q1 - self.q)
+        dq = np.abs(q1 - self.q_ref)
         if cmd.kind == "servoj":
             over = np.flatnonzero(dq / cmd.t > self.qd_max * (1 + 1e-9))
             if len(over):
                 self.alarm(overspeed_alarm(int(over[0])))
                 return
-            self.active = joint_segment(cmd.id, self.q, q1, cmd.t)
+            self.active = joint_segment(cmd.id, self.q_ref, q1, cmd.t, servo=True)
+            self.tracking = True
             return
-        self.active = joint_segment(cmd.id, self.q, q1, float(np.max(dq / (self.qd_max * self._scale(cmd.v)))))
+        self.active = joint_segment(cmd.id, self.q_ref, q1, float(np.max(dq / (self.qd_max * self._scale(cmd.v)))))
 
     def _begin_movl(self, cmd: QueuedCommand) -> None:
         lin = cmd.speed_m_s if cmd.speed_m_s is not None else self.tcp_speed_max * self._scale(cmd.v)
         rot = self.qd_max[0] * (cmd.v / 100.0 if cmd.speed_m_s is not None else self._scale(cmd.v))
         try:
-            self.active = movl_segment(cmd.id, self.q, self.model.fk_flange(self.q), cmd.T, self._ik_flange,
-                                       self._limit_alarm, lin, rot, self.qd_max)
+            self.active = movl_segment(cmd.id, self.q_ref, self.model.fk_flange(self.q_ref), cmd.T,
+                                       self._ik_flange, self._limit_alarm, lin, rot, self.qd_max)
         except MotionAlarm as e:
             self.alarm(e.alarm)
 
     def step(self, dt: float) -> None:
-        """Advance the motion queue by dt seconds."""
-        q_before = self.q.copy()
+        """Advance the motion queue (the reference) by dt seconds, then the arm along it."""
+        q_before, ref_before = self.q.copy(), self.q_ref.copy()
         remaining = dt
         while self.enabled and not self.paused:
             if self.active is None:
@@ -184,20 +196,31 @@ class ControllerState:
             seg.elapsed += use
             remaining -= use
             if seg.elapsed >= seg.duration - 1e-12:
-                self.q, self.active = seg.qs[-1].copy(), None
+                self.q_ref, self.active = seg.qs[-1].copy(), None
                 continue
-            self.q = seg.at(seg.elapsed)
+            self.q_ref = seg.at(seg.elapsed)
             break
-        self.qd = (self.q - q_before) / dt if dt > 0 else np.zeros(6)
+        if not self.tracking:
+            self.q = self.q_ref.copy()
+            self.qd = (self.q - q_before) / dt if dt > 0 else np.zeros(6)
+            return
+        if not self.enabled or self.paused:  # held where it is (as MovJ / MovL are)
+            self.qd = np.zeros(6)
+            return
+        ref_qd = (self.q_ref - ref_before) / dt if dt > 0 else np.zeros(6)
+        self.q, self.qd = follow(self.q, self.qd, self.q_ref, ref_qd, dt, self.qdd_max, self.qd_max)
+        if self.active is None and np.all(np.abs(self.q_ref - self.q) <= SERVO_SETTLED_RAD) and \
+                np.all(np.abs(self.qd) <= self.qdd_max * max(dt, 1e-3)):
+            self.q, self.qd, self.tracking = self.q_ref.copy(), np.zeros(6), False
 
     # -- what it reports -------------------------------------------------------------------------
 
     def feedback(self, run_time_s: float) -> Feedback:
         """The feedback packet's fields now; `run_time_s` is the time since the server started."""
         q_deg = np.rad2deg(self.q)
-        q_target = self.active.qs[-1] if self.active is not None else self.q
+        q_target = self.active.qs[-1] if self.active is not None else self.q_ref
         mode = self.mode()
-        moving = self.active is not None and not self.paused
+        moving = (self.active is not None or self.tracking) and not self.paused
         safety = 0xFF & ~((0b1000001 if self.estop else 0) | (0b10000 if moving else 0))
         return Feedback(
             robot_mode=int(mode),
@@ -224,6 +247,6 @@ class ControllerState:
             robot_mode=int(self.mode()), powered=self.powered, enabled=self.enabled,
             estop=self.estop, paused=self.paused, speed_factor=self.speed_factor,
             current_command_id=self.current_id, queue_length=len(self.queue),
-            moving=self.active is not None, tool_do=self.tool_do, digital_outputs=self.do,
+            moving=self.active is not None or self.tracking, tool_do=self.tool_do, digital_outputs=self.do,
             alarms=tuple(self.alarms),
         )
