@@ -310,3 +310,29 @@ def test_the_panel_in_the_app(scene, tmp_path, server):
 
 def parse_box(text: str) -> tuple[float, ...]:
     return tuple(float(x) for x in text.split(","))
+
+
+def test_masks_from_sam_when_its_weights_are_configured(scene, tmp_path):
+    """A tiny random SAM (shapes and bookkeeping only: its masks mean nothing) takes GrabCut's place."""
+    from tests.scene_import.test_import_sam import _tiny_sam
+
+    res = import_bare(scene, tmp_path / "store")
+    state = open_state(res["session"])
+    try:
+        options = SetupOptions(sam_model=_tiny_sam())
+        actions = SceneSetup(state, options)
+        assert actions.segmenter_name == "sam" and options.segmenter_label().startswith("SAM / SAM2")
+        first = objects(scene)[0]
+        msg = done(actions, state, actions.segment("obj_a", truth_box(scene, first)))
+        obs = state.output("observation")
+        assert obs.instance_names == {1: "obj_a"}, msg
+        assert "grabcut" not in obs.backend and "sam" in obs.backend.lower(), obs.backend
+        assert obs.instance_masks.shape == scene.obs.instance_masks.shape
+        assert state.session.latest_record("observation", "done").version == 2
+    finally:
+        state.close()
+    # Without weights the app says which segmenter it uses and how to get SAM.
+    plain = SetupOptions.build(environ={})
+    assert plain.segmenter_label().startswith("GrabCut") and "--sam-checkpoint" in plain.segmenter_label()
+    env = SetupOptions.build(environ={"EMBOALIGN_SAM_CHECKPOINT": "/models/sam"})
+    assert env.sam_checkpoint == "/models/sam" and "EMBOALIGN_SAM_CHECKPOINT" in env.segmenter_label()
