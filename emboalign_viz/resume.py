@@ -119,7 +119,7 @@ def continue_session(
         if config_edits:
             trial.set_config(**config_edits)
             session.set_config(trial.config)
-        if robot_sim is not False and robot_sim is not None:
+        if robot_sim:
             if trial.world is not None:
                 raise ContinueError("--robot-sim: this is an embedded-tabletop session; its execute stage is the "
                                     "tabletop's own (dispatch it with `emboalign-viz dispatch` instead)")

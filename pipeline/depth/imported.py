@@ -28,7 +28,7 @@ from pipeline.core.types import DepthFit, Observation, Rollout, Track2D, Track3D
 from pipeline.depth.lifting import project
 from pipeline.observation.files import SceneImportError
 from pipeline.tracking.import_files import RolloutTiming, fit_time, read_per_rollout
-from pipeline.tracking.imported import check_queries
+from pipeline.tracking.imported import check_queries, check_rollout
 
 NAME = "import:tracks3d"
 FIELD = "3d tracks"
@@ -61,22 +61,13 @@ class ImportedTracks3D:
         if np.shape(self.query_uv) != (K, 2):
             raise ValueError(f"ImportedTracks3D: query_uv should have shape ({K}, 2), got {np.shape(self.query_uv)}.")
 
-    def _index(self, rollout: int, frames: int | None = None) -> int:
-        N, T = self.valid.shape[:2]
-        if not 0 <= rollout < N:
-            raise ValueError(f"{self.name}: no tracks for rollout {rollout} (the import holds {N} rollouts)")
-        if frames is not None and frames != T:
-            raise ValueError(f"{self.name}: rollout {rollout} has {frames} frames, the imported tracks {T}; import "
-                             f"them again for this frame count")
-        return int(rollout)
-
     def track(self, rollout: Rollout, query_uv: np.ndarray, ctx: StageContext, *,
               support_mask: np.ndarray | None = None, observation: Observation | None = None) -> Track2D:
         """The tracking stage: rollout i's 3D tracks projected into the observation camera."""
         if observation is None:
             raise ValueError(f"{self.name}: projecting the 3D tracks needs the observation's camera")
         check_queries(self.name, self.query_uv, query_uv)
-        i = self._index(int(rollout.index), int(rollout.frames.shape[0]))
+        i = check_rollout(self.name, self.valid.shape, int(rollout.index), int(rollout.frames.shape[0]))
         T, K = self.valid.shape[1:]
         uv, z = project(self.xyz[i].reshape(-1, 3), observation.camera)
         uv, z = uv.reshape(T, K, 2), z.reshape(T, K)
@@ -89,7 +80,7 @@ class ImportedTracks3D:
 
     def track3d(self, rollout: int, observation: Observation) -> Track3D:
         """The depth stage: rollout i's imported 3D tracks (no depth is fitted)."""
-        i = self._index(int(rollout))
+        i = check_rollout(self.name, self.valid.shape, int(rollout))
         H, W = observation.rgb.shape[:2]
         fit = DepthFit(alpha=1.0, beta=0.0, residual_rmse=float("nan"), inlier_fraction=float("nan"),
                        residual_map=np.full((H, W), np.nan, dtype=np.float32), space="imported")

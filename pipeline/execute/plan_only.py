@@ -78,7 +78,7 @@ def execute_imported(trial, trajectory: Trajectory, ctx: StageContext | None = N
     ctx.progress(0.05, "execute: planning on the Nova 2 model")
     prepared = prepare(trial, model, HOME_Q_RAD, config, calibrated=not bool(getattr(trial, "camera_framed", False)))
     record = _plan_record(prepared)
-    if robot_sim is None or robot_sim is False or not prepared.preflight.ok:
+    if not robot_sim or not prepared.preflight.ok:
         verdict = plan_verdict(prepared)
         ctx.progress(1.0, "execute: " + ("plan OK" if verdict.details["plan_ok"] else "plan refused"))
         return Execution(verdict=verdict, trajectory_source=trajectory.source, record=record)

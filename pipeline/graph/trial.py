@@ -199,7 +199,7 @@ class Trial(SceneEdits, StageGraph):
         """Who runs the execute stage: the tabletop, else a simulated controller or the plan alone."""
         if self.world is not None:
             return TabletopExecutor.name
-        return "simulated-controller" if self.robot_sim not in (None, False) else "plan-only"
+        return "simulated-controller" if self.robot_sim else "plan-only"
 
     def _inputs(self) -> GraphInputs:
         kp, prog = self.outputs.get("keypoints"), self.outputs.get("constraints")

@@ -65,13 +65,7 @@ class ImportedTracks2D:
               support_mask: np.ndarray | None = None) -> Track2D:
         """Rollout `rollout.index`'s imported tracks; the queries must be the keypoints they were imported for."""
         check_queries(self.name, self.query_uv, query_uv)
-        i = int(rollout.index)
-        N, T = self.visible.shape[:2]
-        if not 0 <= i < N:
-            raise ValueError(f"{self.name}: no tracks for rollout {i} (the import holds {N} rollouts)")
-        if rollout.frames.shape[0] != T:
-            raise ValueError(f"{self.name}: rollout {i} has {rollout.frames.shape[0]} frames, the imported tracks "
-                             f"{T}; import them again for this frame count")
+        i = check_rollout(self.name, self.visible.shape, int(rollout.index), int(rollout.frames.shape[0]))
         fb_error = np.full(self.visible.shape[1:], np.nan)  # no forward-backward check was made here
         fb_error[0] = 0.0
         ctx.progress(1.0, f"imported tracks of rollout {i}")
@@ -87,6 +81,18 @@ class ImportedTracks2D:
         """The backend from what `arrays` gave (an .npz as loaded)."""
         return cls(uv=np.asarray(arrays["uv"], np.float64), visible=np.asarray(arrays["visible"], bool),
                    query_uv=np.asarray(arrays["query_uv"], np.float64))
+
+
+def check_rollout(name: str, shape: tuple[int, ...], rollout: int, frames: int | None = None) -> int:
+    """`rollout` when imported tracks of `shape` (N, T, ...) hold it, at `frames` frames if given; else raise
+    ValueError saying what the import holds."""
+    N, T = shape[:2]
+    if not 0 <= rollout < N:
+        raise ValueError(f"{name}: no tracks for rollout {rollout} (the import holds {N} rollouts)")
+    if frames is not None and frames != T:
+        raise ValueError(f"{name}: rollout {rollout} has {frames} frames, the imported tracks {T}; import "
+                         f"them again for this frame count")
+    return int(rollout)
 
 
 def check_queries(name: str, imported: np.ndarray, query_uv: np.ndarray) -> None:
